@@ -1,0 +1,1 @@
+//! `cspr bench sac`.

@@ -1,0 +1,480 @@
+//! Every parameter of a run, with the paper's defaults (Table 1 and `shared/paper/NOTES.md`).
+//!
+//! One `Config` is read from TOML (`configs/*.toml`), overridden by `--set key=value`, validated,
+//! and written back out as `config.toml` in the run directory. Unknown fields are errors.
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub use crate::sac::{Activation, SacConfig};
+
+/// A configuration error: which field, which file, what is wrong. The CLI exits with code 2.
+#[derive(Debug, thiserror::Error)]
+#[error("config error in {source_name}: {message}")]
+pub struct ConfigError {
+    pub source_name: String,
+    pub message: String,
+}
+
+impl ConfigError {
+    pub fn new(source_name: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { source_name: source_name.into(), message: message.into() }
+    }
+}
+
+/// Equation 10 has two readings (NOTES.md): the literal `t = t_max (a + 1)` in [0, 2 t_max],
+/// or `t = t_max (a + 1) / 2` in [0, t_max].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TensionMapping {
+    Paper,
+    Half,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Integrator {
+    /// The paper's eq. 7-8: position and velocity both from the old velocity.
+    Euler,
+    /// Classic 4-stage Runge-Kutta, tension held over the step.
+    Rk4,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reward {
+    /// r1 = -K1 eps (eq. 15)
+    R1,
+    /// r2 = -K2 eps^2 (eq. 16)
+    R2,
+    /// r3 = K3 / (1 + K4 eps) (eq. 17)
+    R3,
+}
+
+/// What keeps the mass inside the workspace.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Workspace {
+    /// Inelastic walls: position clamped, velocity into the wall zeroed.
+    Walls,
+    /// Leaving the wall box terminates the episode with `terminate_penalty` subtracted.
+    Terminate,
+}
+
+/// Observation layout (8 floats either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Observation {
+    /// [p, v, a, p_d] (NOTES.md).
+    Paper,
+    /// [p_d - p, v, a / |g|, p_d]: the error is given directly, accelerations in units of g.
+    Relative,
+}
+
+/// How the normalized action becomes cable tensions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionMode {
+    /// Eq. 10 through `tension_mapping`.
+    Absolute,
+    /// Residual around the gravity-compensating (static) tensions at the current position:
+    /// t = clamp(t_static(p) + residual_scale * t_hi / 2 * a, 0, t_hi).
+    Residual,
+}
+
+/// An axis-aligned box, `x = [lo, hi]`, `y = [lo, hi]` (metres, x down).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Box2 {
+    pub x: [f64; 2],
+    pub y: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Attachment point of cable 1 (m): [0, -0.3].
+    pub anchor1: [f64; 2],
+    /// Attachment point of cable 2 (m): [0, 0.3].
+    pub anchor2: [f64; 2],
+    /// End-effector mass (kg): 0.5.
+    pub mass: f64,
+    /// Gravity (m/s^2), x pointing down: [9.81, 0].
+    pub gravity: [f64; 2],
+    /// t_max of eq. 10 (N): 10.
+    pub t_max: f64,
+    /// Reading of eq. 10: `paper` (tensions in [0, 2 t_max]) or `half` ([0, t_max]).
+    pub tension_mapping: TensionMapping,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            anchor1: [0.0, -0.3],
+            anchor2: [0.0, 0.3],
+            mass: 0.5,
+            gravity: [9.81, 0.0],
+            t_max: 10.0,
+            tension_mapping: TensionMapping::Paper,
+        }
+    }
+}
+
+impl RobotConfig {
+    /// Largest tension the mapping can produce (N).
+    pub fn t_hi(&self) -> f64 {
+        match self.tension_mapping {
+            TensionMapping::Paper => 2.0 * self.t_max,
+            TensionMapping::Half => self.t_max,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// Integration time step (s): 0.005.
+    pub dt: f64,
+    /// Episode length (steps) before truncation: 4000 (20 s).
+    pub episode_steps: u32,
+    pub integrator: Integrator,
+    pub reward: Reward,
+    pub k1: f64,
+    pub k2: f64,
+    pub k3: f64,
+    pub k4: f64,
+    /// Box the start position is sampled from (uniform).
+    pub start_box: Box2,
+    /// Box the target is sampled from (uniform).
+    pub target_box: Box2,
+    pub workspace: Workspace,
+    /// Wall box: x in [0.005, 1.5], y in [-0.6, 0.6].
+    pub walls: Box2,
+    /// Subtracted from the reward of the step that leaves the box (workspace = terminate).
+    pub terminate_penalty: f64,
+    pub observation: Observation,
+    pub action: ActionMode,
+    /// Scale of the residual action (fraction of t_hi / 2).
+    pub residual_scale: f64,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        let paper_box = Box2 { x: [0.0, 1.0], y: [-0.3, 0.3] };
+        Self {
+            dt: 0.005,
+            episode_steps: 4000,
+            integrator: Integrator::Rk4,
+            reward: Reward::R3,
+            k1: 1.0,
+            k2: 1.0,
+            k3: 1.0,
+            k4: 10.0,
+            start_box: paper_box,
+            target_box: paper_box,
+            workspace: Workspace::Walls,
+            walls: Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] },
+            terminate_penalty: 100.0,
+            observation: Observation::Paper,
+            action: ActionMode::Absolute,
+            residual_scale: 1.0,
+        }
+    }
+}
+
+/// Which batched environment implementation steps the robots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// WGSL compute shader through wgpu (any adapter, lavapipe included).
+    Gpu,
+    /// The f64 CPU reference.
+    Cpu,
+}
+
+/// Where candle runs the learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LearnerDevice {
+    Cpu,
+    Cuda,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Environments stepped in lockstep (N). The paper: 1.
+    pub num_envs: usize,
+    /// Gradient updates per iteration (G). The paper: 1.
+    pub updates_per_iter: usize,
+    /// Batch size of each update (B). Table 1: 256.
+    pub batch_size: usize,
+    /// Total environment steps (all environments together). Table 1: 200k.
+    pub total_env_steps: u64,
+    /// Env steps collected with uniform random actions before learning starts. stable-baselines: 100.
+    pub learning_starts: u64,
+    /// Replay capacity (transitions). stable-baselines: 50 000.
+    pub buffer_size: usize,
+    pub backend: Backend,
+    pub device: LearnerDevice,
+    pub seed: u64,
+    /// Log a metrics row every this many env steps.
+    pub log_interval: u64,
+    /// Evaluate every this many env steps (0: only at the end).
+    pub eval_interval: u64,
+    /// Checkpoint every this many env steps (0: only at the end).
+    pub checkpoint_interval: u64,
+    /// Keep the replay buffer in checkpoints (exact resume).
+    pub checkpoint_replay: bool,
+    /// Stop after this many seconds of wall time (0: no limit); the run ends with a final eval.
+    pub max_wall_s: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            num_envs: 1,
+            updates_per_iter: 1,
+            batch_size: 256,
+            total_env_steps: 200_000,
+            learning_starts: 100,
+            buffer_size: 50_000,
+            backend: Backend::Cpu,
+            device: LearnerDevice::Cpu,
+            seed: 0,
+            log_interval: 4000,
+            eval_interval: 20_000,
+            checkpoint_interval: 20_000,
+            checkpoint_replay: true,
+            max_wall_s: 0.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Start/target pairs of the fixed evaluation set.
+    pub episodes: usize,
+    /// Seed of the evaluation set (apart from the training seed: every run sees the same pairs).
+    pub seed: u64,
+    /// Success threshold on the final error (m): 1 cm.
+    pub success_threshold: f64,
+    /// Fraction of the episode, at its end, the final error is averaged over: 10%.
+    pub final_fraction: f64,
+    /// Tension margin for a target to count as holdable at rest (fraction of t_hi kept free).
+    pub hold_margin: f64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { episodes: 100, seed: 12345, success_threshold: 0.01, final_fraction: 0.1, hold_margin: 0.0 }
+    }
+}
+
+/// Reference the PD controller tracks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reference {
+    /// Jump to the target at t = 0.
+    Step,
+    /// Minimum-jerk quintic from the start to the target over `reference_time`, with feed-forward.
+    Quintic,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Natural frequency (rad/s): Kp = omega_n^2.
+    pub omega_n: f64,
+    /// Damping ratio: Kd = 2 zeta omega_n.
+    pub zeta: f64,
+    pub reference: Reference,
+    /// Duration of the quintic reference (s).
+    pub reference_time: f64,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self { omega_n: 8.0, zeta: 1.0, reference: Reference::Step, reference_time: 1.0 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub robot: RobotConfig,
+    pub task: TaskConfig,
+    pub sac: SacConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+    pub control: ControlConfig,
+}
+
+/// The embedded default configuration (`configs/fast.toml`).
+pub const DEFAULT_CONFIG: &str = include_str!("../configs/fast.toml");
+
+impl Config {
+    /// Parse TOML text; `source_name` names the file in errors.
+    pub fn from_toml(text: &str, source_name: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::new(source_name, e.to_string()))?;
+        cfg.validate().map_err(|m| ConfigError::new(source_name, m))?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::new(&name, format!("cannot read: {e}")))?;
+        Self::from_toml(&text, &name)
+    }
+
+    pub fn embedded_default() -> Result<Self, ConfigError> {
+        Self::from_toml(DEFAULT_CONFIG, "embedded default (configs/fast.toml)")
+    }
+
+    /// Apply `key=value` overrides (`train.num_envs=64`, `task.integrator="euler"` or `task.integrator=euler`).
+    /// The value is parsed as TOML; a bare word that is not valid TOML is taken as a string.
+    pub fn with_overrides(&self, sets: &[String], source_name: &str) -> Result<Self, ConfigError> {
+        let mut doc = toml::Value::try_from(self).map_err(|e| ConfigError::new(source_name, e.to_string()))?;
+        for set in sets {
+            let (key, raw) = set
+                .split_once('=')
+                .ok_or_else(|| ConfigError::new("--set", format!("`{set}` is not key=value")))?;
+            let key = key.trim();
+            let value = parse_toml_value(raw.trim());
+            let mut node = &mut doc;
+            let parts: Vec<&str> = key.split('.').collect();
+            for (i, part) in parts.iter().enumerate() {
+                let table = node
+                    .as_table_mut()
+                    .ok_or_else(|| ConfigError::new("--set", format!("`{key}`: `{part}` is not inside a table")))?;
+                if i + 1 == parts.len() {
+                    if !table.contains_key(*part) && !is_optional_field(key) {
+                        return Err(ConfigError::new("--set", format!("unknown field `{key}`")));
+                    }
+                    table.insert(part.to_string(), value.clone());
+                    break;
+                }
+                node = table
+                    .get_mut(*part)
+                    .ok_or_else(|| ConfigError::new("--set", format!("unknown field `{key}`")))?;
+            }
+        }
+        let text = toml::to_string(&doc).map_err(|e| ConfigError::new(source_name, e.to_string()))?;
+        let cfg: Config = toml::from_str(&text).map_err(|e| ConfigError::new("--set", e.to_string()))?;
+        cfg.validate().map_err(|m| ConfigError::new("--set", m))?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Range checks the type system cannot express. The message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let r = &self.robot;
+        let t = &self.task;
+        let positive = [
+            ("robot.mass", r.mass),
+            ("robot.t_max", r.t_max),
+            ("task.dt", t.dt),
+            ("task.k4", t.k4),
+            ("sac.gamma", self.sac.gamma),
+            ("sac.tau", self.sac.tau),
+            ("sac.lr_actor", self.sac.lr_actor),
+            ("sac.lr_critic", self.sac.lr_critic),
+            ("sac.lr_alpha", self.sac.lr_alpha),
+            ("sac.alpha_init", self.sac.alpha_init),
+            ("control.omega_n", self.control.omega_n),
+            ("control.reference_time", self.control.reference_time),
+            ("eval.success_threshold", self.eval.success_threshold),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("`{name}` must be a positive finite number, got {v}"));
+            }
+        }
+        let finite = [
+            ("robot.anchor1", r.anchor1.to_vec()),
+            ("robot.anchor2", r.anchor2.to_vec()),
+            ("robot.gravity", r.gravity.to_vec()),
+            ("task.k1", vec![t.k1, t.k2, t.k3]),
+            ("task.terminate_penalty", vec![t.terminate_penalty]),
+            ("task.residual_scale", vec![t.residual_scale]),
+            ("control.zeta", vec![self.control.zeta]),
+        ];
+        for (name, v) in finite {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(format!("`{name}` must be finite"));
+            }
+        }
+        if r.anchor1 == r.anchor2 {
+            return Err("`robot.anchor1` and `robot.anchor2` must differ".into());
+        }
+        for (name, b) in [("task.start_box", t.start_box), ("task.target_box", t.target_box), ("task.walls", t.walls)] {
+            if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1]) || b.x.iter().chain(b.y.iter()).any(|v| !v.is_finite()) {
+                return Err(format!("`{name}`: each axis must be [lo, hi] with lo <= hi"));
+            }
+        }
+        if t.episode_steps == 0 {
+            return Err("`task.episode_steps` must be at least 1".into());
+        }
+        if !(self.sac.gamma < 1.0) || !(self.sac.tau <= 1.0) {
+            return Err("`sac.gamma` must be < 1 and `sac.tau` <= 1".into());
+        }
+        if self.sac.log_std_min >= self.sac.log_std_max {
+            return Err("`sac.log_std_min` must be below `sac.log_std_max`".into());
+        }
+        if self.sac.actor_hidden.is_empty() || self.sac.actor_hidden.contains(&0) {
+            return Err("`sac.actor_hidden` needs at least one layer, each of width >= 1".into());
+        }
+        if self.sac.critic_hidden.is_empty() || self.sac.critic_hidden.contains(&0) {
+            return Err("`sac.critic_hidden` needs at least one layer, each of width >= 1".into());
+        }
+        if self.sac.target_update_interval == 0 {
+            return Err("`sac.target_update_interval` must be at least 1".into());
+        }
+        let tr = &self.train;
+        if tr.num_envs == 0 {
+            return Err("`train.num_envs` must be at least 1".into());
+        }
+        if tr.batch_size == 0 {
+            return Err("`train.batch_size` must be at least 1".into());
+        }
+        if tr.buffer_size < tr.num_envs {
+            return Err(format!(
+                "`train.buffer_size` ({}) must hold at least one step of all `train.num_envs` ({})",
+                tr.buffer_size, tr.num_envs
+            ));
+        }
+        if tr.log_interval == 0 {
+            return Err("`train.log_interval` must be at least 1".into());
+        }
+        if !(tr.max_wall_s >= 0.0) {
+            return Err("`train.max_wall_s` must be >= 0".into());
+        }
+        let e = &self.eval;
+        if e.episodes == 0 {
+            return Err("`eval.episodes` must be at least 1".into());
+        }
+        if !(e.final_fraction > 0.0 && e.final_fraction <= 1.0) {
+            return Err("`eval.final_fraction` must be in (0, 1]".into());
+        }
+        if !(e.hold_margin >= 0.0 && e.hold_margin < 1.0) {
+            return Err("`eval.hold_margin` must be in [0, 1)".into());
+        }
+        Ok(())
+    }
+}
+
+/// Fields whose default is absent (`Option`) and may be set although the written TOML lacks them.
+fn is_optional_field(key: &str) -> bool {
+    matches!(key, "sac.target_entropy")
+}
+
+fn parse_toml_value(raw: &str) -> toml::Value {
+    let wrapped = format!("v = {raw}");
+    match toml::from_str::<toml::Table>(&wrapped) {
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}

@@ -1,0 +1,317 @@
+//! The CPU reference of the CSPR physics, in f64: the oracle every other path is tested against.
+//!
+//! Frame: x vertical pointing down, y horizontal (NOTES.md). Each function is one equation; the
+//! WGSL kernel (`shaders/physics.wgsl`) implements the same functions, name for name.
+use crate::config::{ActionMode, Box2, Config, Integrator, Observation, Reward, Workspace};
+use nalgebra::Vector2;
+
+pub type V2 = Vector2<f64>;
+
+/// Below this cable length the unit vector is taken as zero (the mass sits on the anchor).
+pub const MIN_CABLE_LENGTH: f64 = 1e-9;
+
+/// The constants of one robot and task, flattened from `Config` for the hot loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Params {
+    pub anchors: [V2; 2],
+    pub mass: f64,
+    pub gravity: V2,
+    pub t_max: f64,
+    /// Largest tension the mapping produces.
+    pub t_hi: f64,
+    /// Eq. 10 offset/scale: t = t_scale (a + 1).
+    pub t_scale: f64,
+    pub dt: f64,
+    pub episode_steps: u32,
+    pub integrator: Integrator,
+    pub reward: Reward,
+    pub k: [f64; 4],
+    pub start_box: Box2,
+    pub target_box: Box2,
+    pub workspace: Workspace,
+    pub walls: Box2,
+    pub terminate_penalty: f64,
+    pub observation: Observation,
+    pub action: ActionMode,
+    pub residual_scale: f64,
+}
+
+impl Params {
+    pub fn from_config(cfg: &Config) -> Self {
+        let r = &cfg.robot;
+        let t = &cfg.task;
+        let t_hi = r.t_hi();
+        Self {
+            anchors: [V2::from(r.anchor1), V2::from(r.anchor2)],
+            mass: r.mass,
+            gravity: V2::from(r.gravity),
+            t_max: r.t_max,
+            t_hi,
+            t_scale: t_hi / 2.0,
+            dt: t.dt,
+            episode_steps: t.episode_steps,
+            integrator: t.integrator,
+            reward: t.reward,
+            k: [t.k1, t.k2, t.k3, t.k4],
+            start_box: t.start_box,
+            target_box: t.target_box,
+            workspace: t.workspace,
+            walls: t.walls,
+            terminate_penalty: t.terminate_penalty,
+            observation: t.observation,
+            action: t.action,
+            residual_scale: t.residual_scale,
+        }
+    }
+}
+
+/// Unit vectors from the end-effector toward each attachment point: e_i = (a_i - p) / |a_i - p|.
+pub fn cable_units(p: V2, prm: &Params) -> [V2; 2] {
+    prm.anchors.map(|a| {
+        let d = a - p;
+        let len = d.norm();
+        if len > MIN_CABLE_LENGTH {
+            d / len
+        } else {
+            V2::zeros()
+        }
+    })
+}
+
+/// Forward dynamics (eq. 4-5): p'' = (1/m) M t + g, M = [e1 e2].
+pub fn acceleration(p: V2, t: [f64; 2], prm: &Params) -> V2 {
+    let [e1, e2] = cable_units(p, prm);
+    (e1 * t[0] + e2 * t[1]) / prm.mass + prm.gravity
+}
+
+/// Clamp an action component to [-1, 1]; a NaN becomes 0 and is reported.
+pub fn sanitize_action(a: f64) -> (f64, bool) {
+    if a.is_nan() {
+        (0.0, true)
+    } else {
+        (a.clamp(-1.0, 1.0), false)
+    }
+}
+
+/// Eq. 10 (`paper`: t = t_max (a + 1); `half`: t = t_max (a + 1) / 2), for a sanitized action.
+pub fn tension_from_action(a: f64, prm: &Params) -> f64 {
+    prm.t_scale * (a + 1.0)
+}
+
+/// Tensions holding the mass at rest at p: solve M t = -m g (a 2x2 system). `None` where M is
+/// singular. Components may be negative (the cables cannot hold that point) or above t_hi.
+pub fn static_tensions(p: V2, prm: &Params) -> Option<[f64; 2]> {
+    let [e1, e2] = cable_units(p, prm);
+    let det = e1.x * e2.y - e2.x * e1.y;
+    if det.abs() < 1e-12 {
+        return None;
+    }
+    let f = -prm.mass * prm.gravity;
+    let t1 = (f.x * e2.y - e2.x * f.y) / det;
+    let t2 = (e1.x * f.y - f.x * e1.y) / det;
+    Some([t1, t2])
+}
+
+/// Can the mass be held at rest at p with tensions in [0, (1 - margin) t_hi]?
+pub fn holdable(p: V2, prm: &Params, margin: f64) -> bool {
+    match static_tensions(p, prm) {
+        Some(t) => t.iter().all(|&ti| ti >= 0.0 && ti <= (1.0 - margin) * prm.t_hi),
+        None => false,
+    }
+}
+
+/// Gravity-compensating tensions at p, limited to [0, t_hi] (the residual action's base).
+pub fn compensating_tensions(p: V2, prm: &Params) -> [f64; 2] {
+    match static_tensions(p, prm) {
+        Some(t) => t.map(|ti| ti.clamp(0.0, prm.t_hi)),
+        None => [prm.t_hi, prm.t_hi],
+    }
+}
+
+/// Tensions (N) for a sanitized normalized action at position p, per `task.action`.
+pub fn tensions(action: [f64; 2], p: V2, prm: &Params) -> [f64; 2] {
+    match prm.action {
+        ActionMode::Absolute => action.map(|a| tension_from_action(a, prm)),
+        ActionMode::Residual => {
+            let base = compensating_tensions(p, prm);
+            let s = prm.residual_scale * prm.t_scale;
+            [(base[0] + s * action[0]).clamp(0.0, prm.t_hi), (base[1] + s * action[1]).clamp(0.0, prm.t_hi)]
+        }
+    }
+}
+
+/// The paper's Euler step (eq. 7-8): both updates use the old velocity and acceleration.
+pub fn euler_step(p: V2, v: V2, t: [f64; 2], prm: &Params) -> (V2, V2) {
+    let a = acceleration(p, t, prm);
+    let dt = prm.dt;
+    (p + v * dt + a * (0.5 * dt * dt), v + a * dt)
+}
+
+/// Classic RK4 on the state (p, v), tension held constant over the step.
+pub fn rk4_step(p: V2, v: V2, t: [f64; 2], prm: &Params) -> (V2, V2) {
+    let h = prm.dt;
+    let k1v = acceleration(p, t, prm);
+    let k1p = v;
+    let k2v = acceleration(p + k1p * (0.5 * h), t, prm);
+    let k2p = v + k1v * (0.5 * h);
+    let k3v = acceleration(p + k2p * (0.5 * h), t, prm);
+    let k3p = v + k2v * (0.5 * h);
+    let k4v = acceleration(p + k3p * h, t, prm);
+    let k4p = v + k3v * h;
+    (
+        p + (k1p + k2p * 2.0 + k3p * 2.0 + k4p) * (h / 6.0),
+        v + (k1v + k2v * 2.0 + k3v * 2.0 + k4v) * (h / 6.0),
+    )
+}
+
+pub fn integrate(p: V2, v: V2, t: [f64; 2], prm: &Params) -> (V2, V2) {
+    match prm.integrator {
+        Integrator::Euler => euler_step(p, v, t, prm),
+        Integrator::Rk4 => rk4_step(p, v, t, prm),
+    }
+}
+
+/// Is p outside the wall box? (NaN counts as outside.)
+pub fn outside(p: V2, b: &Box2) -> bool {
+    !(p.x >= b.x[0] && p.x <= b.x[1] && p.y >= b.y[0] && p.y <= b.y[1])
+}
+
+/// Inelastic walls: clamp the position into the box and zero the velocity component pointing
+/// further out. A non-finite state is put back at the box centre at rest.
+pub fn apply_walls(p: V2, v: V2, b: &Box2) -> (V2, V2) {
+    if !(p.x.is_finite() && p.y.is_finite() && v.x.is_finite() && v.y.is_finite()) {
+        return (V2::new(0.5 * (b.x[0] + b.x[1]), 0.5 * (b.y[0] + b.y[1])), V2::zeros());
+    }
+    let mut q = p;
+    let mut w = v;
+    if q.x < b.x[0] {
+        q.x = b.x[0];
+        w.x = w.x.max(0.0);
+    } else if q.x > b.x[1] {
+        q.x = b.x[1];
+        w.x = w.x.min(0.0);
+    }
+    if q.y < b.y[0] {
+        q.y = b.y[0];
+        w.y = w.y.max(0.0);
+    } else if q.y > b.y[1] {
+        q.y = b.y[1];
+        w.y = w.y.min(0.0);
+    }
+    (q, w)
+}
+
+/// Rewards r1 (eq. 15), r2 (eq. 16), r3 (eq. 17) of the position error eps.
+pub fn reward(eps: f64, prm: &Params) -> f64 {
+    match prm.reward {
+        Reward::R1 => -prm.k[0] * eps,
+        Reward::R2 => -prm.k[1] * eps * eps,
+        Reward::R3 => prm.k[2] / (1.0 + prm.k[3] * eps),
+    }
+}
+
+/// Total energy under constant tension t: the system is conservative with potential
+/// U = -m g.p + t1 |a1 - p| + t2 |a2 - p| (a cable pulling with constant force).
+pub fn energy(p: V2, v: V2, t: [f64; 2], prm: &Params) -> f64 {
+    0.5 * prm.mass * v.norm_squared() - prm.mass * prm.gravity.dot(&p)
+        + t[0] * (prm.anchors[0] - p).norm()
+        + t[1] * (prm.anchors[1] - p).norm()
+}
+
+/// The observation (8 floats) of a state whose last applied acceleration is `a`.
+pub fn observation(p: V2, v: V2, a: V2, target: V2, prm: &Params) -> [f64; 8] {
+    match prm.observation {
+        Observation::Paper => [p.x, p.y, v.x, v.y, a.x, a.y, target.x, target.y],
+        Observation::Relative => {
+            let g = prm.gravity.norm().max(1e-12);
+            [target.x - p.x, target.y - p.y, v.x, v.y, a.x / g, a.y / g, target.x, target.y]
+        }
+    }
+}
+
+/// One robot's state between steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvState {
+    pub p: V2,
+    pub v: V2,
+    /// Acceleration under the tension last applied (g after a reset).
+    pub a: V2,
+    pub target: V2,
+    /// Steps taken in this episode.
+    pub step: u32,
+    /// Episodes begun by this environment since the seed (drives the reset RNG).
+    pub episode: u32,
+}
+
+/// What one step reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepResult {
+    pub reward: f64,
+    pub error: f64,
+    pub tension: [f64; 2],
+    pub terminated: bool,
+    pub truncated: bool,
+    pub invalid_action: bool,
+}
+
+/// action -> tension -> integrate -> walls -> reward -> termination/truncation. No reset here.
+pub fn step(s: &mut EnvState, action: [f64; 2], prm: &Params) -> StepResult {
+    let (a0, bad0) = sanitize_action(action[0]);
+    let (a1, bad1) = sanitize_action(action[1]);
+    let t = tensions([a0, a1], s.p, prm);
+    let mut r = advance(s, t, prm);
+    r.invalid_action = bad0 || bad1;
+    r
+}
+
+/// Clamp raw tensions (N) to [0, t_hi]; a NaN becomes 0 and is reported.
+pub fn sanitize_tension(t: f64, prm: &Params) -> (f64, bool) {
+    if t.is_nan() {
+        (0.0, true)
+    } else {
+        (t.clamp(0.0, prm.t_hi), false)
+    }
+}
+
+/// A step driven by tensions in newtons (open-loop files, classical controllers).
+pub fn step_tensions(s: &mut EnvState, tension: [f64; 2], prm: &Params) -> StepResult {
+    let (t0, bad0) = sanitize_tension(tension[0], prm);
+    let (t1, bad1) = sanitize_tension(tension[1], prm);
+    let mut r = advance(s, [t0, t1], prm);
+    r.invalid_action = bad0 || bad1;
+    r
+}
+
+/// integrate -> walls -> reward -> termination/truncation under tensions t.
+pub fn advance(s: &mut EnvState, t: [f64; 2], prm: &Params) -> StepResult {
+    let (p, v) = integrate(s.p, s.v, t, prm);
+    let mut terminated = false;
+    let (p, v) = match prm.workspace {
+        Workspace::Walls => apply_walls(p, v, &prm.walls),
+        Workspace::Terminate => {
+            if outside(p, &prm.walls) {
+                terminated = true;
+                apply_walls(p, v, &prm.walls)
+            } else {
+                (p, v)
+            }
+        }
+    };
+    s.p = p;
+    s.v = v;
+    s.a = acceleration(p, t, prm);
+    s.step += 1;
+    let error = (s.target - p).norm();
+    let mut r = reward(error, prm);
+    if terminated {
+        r -= prm.terminate_penalty;
+    }
+    StepResult {
+        reward: r,
+        error,
+        tension: t,
+        terminated,
+        truncated: !terminated && s.step >= prm.episode_steps,
+        invalid_action: false,
+    }
+}

@@ -1,0 +1,95 @@
+//! The batched environment API the trainer drives, with two backends behind it:
+//! `gpu` (WGSL kernel through wgpu) and `cpu` (the f64 reference, many environments).
+pub mod cpu;
+pub mod dynamics;
+pub mod rng;
+
+pub use cpu::CpuEnv;
+pub use dynamics::Params;
+
+use crate::config::{Backend, Config};
+
+/// Observation floats per environment: [p, v, a, p_d] (or the relative layout).
+pub const OBS_DIM: usize = 8;
+/// Action floats per environment: two normalized tensions.
+pub const ACT_DIM: usize = 2;
+
+/// Bits of `StepOutput::flags`.
+pub const FLAG_TERMINATED: u32 = 1;
+pub const FLAG_TRUNCATED: u32 = 2;
+/// The action held a NaN (replaced by 0 before use).
+pub const FLAG_INVALID_ACTION: u32 = 4;
+
+/// What one batched step returns, row-major over environments.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StepOutput {
+    /// [N * OBS_DIM] observation after the step (after an auto-reset where an episode ended).
+    pub obs: Vec<f32>,
+    /// [N] reward of the step.
+    pub reward: Vec<f32>,
+    /// [N] FLAG_* bits.
+    pub flags: Vec<u32>,
+    /// [N] distance to the target after the step (before any reset).
+    pub error: Vec<f32>,
+    /// [N * ACT_DIM] tensions applied (N); filled only when `record_tension` is on.
+    pub tension: Vec<f32>,
+    /// [N * OBS_DIM] last observation of an episode that just ended (rows of other envs: unspecified).
+    pub final_obs: Vec<f32>,
+}
+
+impl StepOutput {
+    pub fn done(&self, i: usize) -> bool {
+        self.flags[i] & (FLAG_TERMINATED | FLAG_TRUNCATED) != 0
+    }
+    pub fn invalid_actions(&self) -> usize {
+        self.flags.iter().filter(|f| *f & FLAG_INVALID_ACTION != 0).count()
+    }
+}
+
+/// How the step's input is read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Input<'a> {
+    /// Normalized actions in [-1, 1] ([N * ACT_DIM]), mapped to tensions by `task.action`.
+    Actions(&'a [f32]),
+    /// Tensions in newtons ([N * ACT_DIM]), applied as given (clamped to [0, t_hi]).
+    Tensions(&'a [f32]),
+}
+
+/// All environment state, exact (f32 GPU state is widened losslessly), for checkpoints.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EnvSnapshot {
+    pub seed: u64,
+    /// [N * 8]: p, v, a, target.
+    pub state: Vec<f64>,
+    pub step: Vec<u32>,
+    pub episode: Vec<u32>,
+}
+
+pub trait BatchedEnv {
+    fn num_envs(&self) -> usize;
+    /// "cpu" or "gpu (<adapter name>, <backend>)".
+    fn describe(&self) -> String;
+    /// Start every environment's episode 0 from `seed`; returns the observations.
+    fn reset(&mut self, seed: u64) -> anyhow::Result<Vec<f32>>;
+    /// Put environment i at rest at starts[i] heading for targets[i] (evaluation sets); later
+    /// auto-resets continue from the seed of the last `reset`.
+    fn reset_to(&mut self, starts: &[[f64; 2]], targets: &[[f64; 2]]) -> anyhow::Result<Vec<f32>>;
+    /// Step all environments once, auto-resetting those whose episode ended.
+    fn step(&mut self, input: Input<'_>) -> anyhow::Result<&StepOutput>;
+    /// Fill `StepOutput::tension` from now on (costs a readback on the GPU).
+    fn set_record_tension(&mut self, on: bool);
+    fn snapshot(&mut self) -> anyhow::Result<EnvSnapshot>;
+    fn restore(&mut self, snap: &EnvSnapshot) -> anyhow::Result<()>;
+}
+
+/// Build the backend named by `backend` for `num_envs` environments.
+pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
+    match backend {
+        Backend::Cpu => Ok(Box::new(CpuEnv::new(cfg, num_envs)?)),
+        Backend::Gpu => make_gpu_env(cfg, num_envs),
+    }
+}
+
+fn make_gpu_env(_cfg: &Config, _num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
+    anyhow::bail!("the gpu backend is not built yet")
+}

@@ -1,0 +1,3 @@
+//! Soft Actor-Critic in candle.
+mod config;
+pub use config::{Activation, SacConfig};

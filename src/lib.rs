@@ -6,6 +6,7 @@
 //! `eval`, `control`, `plot`, `bench` the orchestration the CLI (`main.rs`) calls.
 pub mod bench_sac;
 pub mod config;
+pub mod control;
 pub mod env;
 pub mod replay;
 pub mod sac;

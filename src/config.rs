@@ -227,6 +227,9 @@ pub struct TrainConfig {
     pub checkpoint_replay: bool,
     /// Stop after this many seconds of wall time (0: no limit); the run ends with a final eval.
     pub max_wall_s: f64,
+    /// Episode length of the training environments (0: `task.episode_steps`). Shorter training
+    /// episodes see more start/target pairs; evaluation always runs `task.episode_steps`.
+    pub episode_steps: u32,
 }
 
 impl Default for TrainConfig {
@@ -246,6 +249,7 @@ impl Default for TrainConfig {
             checkpoint_interval: 20_000,
             checkpoint_replay: true,
             max_wall_s: 0.0,
+            episode_steps: 0,
         }
     }
 }

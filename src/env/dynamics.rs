@@ -229,6 +229,18 @@ pub fn observation(p: V2, v: V2, a: V2, target: V2, prm: &Params) -> [f64; 8] {
     }
 }
 
+/// Position, velocity and acceleration back from an observation (the inverse of `observation`).
+pub fn decode_observation(o: &[f64], prm: &Params) -> (V2, V2, V2) {
+    let v = V2::new(o[2], o[3]);
+    match prm.observation {
+        Observation::Paper => (V2::new(o[0], o[1]), v, V2::new(o[4], o[5])),
+        Observation::Relative => {
+            let g = prm.gravity.norm().max(1e-12);
+            (V2::new(o[6] - o[0], o[7] - o[1]), v, V2::new(o[4] * g, o[5] * g))
+        }
+    }
+}
+
 /// One robot's state between steps.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EnvState {

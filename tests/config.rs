@@ -1,0 +1,109 @@
+//! Config files parse, defaults are the paper's, and bad input is named.
+use cspr::config::{ActionMode, Config, Integrator, Observation, Reward, TensionMapping};
+
+fn shipped() -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn every_shipped_config_parses_and_is_complete() {
+    let files = shipped();
+    assert!(files.len() >= 7, "expected the paper and fast configs, found {files:?}");
+    for f in files {
+        let cfg = Config::from_file(&f).unwrap_or_else(|e| panic!("{e}"));
+        // Complete: every field is written in the file, so the file alone says what runs.
+        let text = std::fs::read_to_string(&f).unwrap();
+        let table: toml::Table = toml::from_str(&text).unwrap();
+        for section in ["robot", "task", "sac", "train", "eval"] {
+            assert!(table.contains_key(section), "{}: no [{section}]", f.display());
+        }
+        assert!(cfg.validate().is_ok());
+    }
+}
+
+#[test]
+fn defaults_are_the_papers_table_1() {
+    let c = Config::default();
+    assert_eq!(c.robot.anchor1, [0.0, -0.3]);
+    assert_eq!(c.robot.anchor2, [0.0, 0.3]);
+    assert_eq!(c.robot.mass, 0.5);
+    assert_eq!(c.robot.t_max, 10.0);
+    assert_eq!(c.robot.tension_mapping, TensionMapping::Paper);
+    assert_eq!(c.robot.t_hi(), 20.0);
+    assert_eq!(c.task.dt, 0.005);
+    assert_eq!(c.task.episode_steps, 4000);
+    assert_eq!(c.sac.lr_actor, 1e-4);
+    assert_eq!(c.sac.actor_hidden, vec![256, 256]);
+    assert_eq!(c.train.batch_size, 256);
+    assert_eq!(c.train.total_env_steps, 200_000);
+    assert_eq!(c.train.num_envs, 1);
+    assert_eq!(c.task.k4, 10.0);
+    let paper = Config::from_file(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/paper-r3.toml"))).unwrap();
+    assert_eq!(paper.robot, c.robot);
+    assert_eq!(paper.task, c.task);
+    assert_eq!(paper.task.observation, Observation::Paper);
+    assert_eq!(paper.task.action, ActionMode::Absolute);
+}
+
+#[test]
+fn fig6_configs_differ_only_in_the_integrator() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/");
+    let e = Config::from_file(std::path::Path::new(&format!("{dir}paper-euler-dt0.01.toml"))).unwrap();
+    let mut r = Config::from_file(std::path::Path::new(&format!("{dir}paper-rk4-dt0.01.toml"))).unwrap();
+    assert_eq!(e.task.integrator, Integrator::Euler);
+    assert_eq!(r.task.integrator, Integrator::Rk4);
+    assert_eq!(e.task.dt, 0.01);
+    assert_eq!(e.task.reward, Reward::R3);
+    assert_eq!(e.train.total_env_steps, 100_000);
+    r.task.integrator = Integrator::Euler;
+    assert_eq!(e, r);
+}
+
+#[test]
+fn unknown_field_is_named_with_the_file() {
+    let err = Config::from_toml("[task]\nintegrater = \"rk4\"\n", "my.toml").unwrap_err().to_string();
+    assert!(err.contains("my.toml") && err.contains("integrater"), "{err}");
+    let err = Config::from_toml("[trian]\n", "x.toml").unwrap_err().to_string();
+    assert!(err.contains("trian"), "{err}");
+}
+
+#[test]
+fn invalid_values_are_named() {
+    let err = Config::from_toml("[task]\ndt = -1.0\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("task.dt"), "{err}");
+    let err = Config::from_toml("[task]\nintegrator = \"rk5\"\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("rk5"), "{err}");
+    let err = Config::from_toml("[train]\nnum_envs = 0\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("train.num_envs"), "{err}");
+    let err = Config::from_toml("[robot]\nmass = \"heavy\"\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("mass"), "{err}");
+}
+
+#[test]
+fn overrides_apply_and_unknown_keys_fail() {
+    let c = Config::default();
+    let sets = vec!["train.num_envs=64".to_string(), "task.integrator=euler".to_string(), "sac.actor_hidden=[64,64]".to_string()];
+    let o = c.with_overrides(&sets, "test").unwrap();
+    assert_eq!(o.train.num_envs, 64);
+    assert_eq!(o.task.integrator, Integrator::Euler);
+    assert_eq!(o.sac.actor_hidden, vec![64, 64]);
+    let err = c.with_overrides(&["train.num_env=3".to_string()], "test").unwrap_err().to_string();
+    assert!(err.contains("train.num_env"), "{err}");
+    let err = c.with_overrides(&["task.dt=0".to_string()], "test").unwrap_err().to_string();
+    assert!(err.contains("task.dt"), "{err}");
+    let o = c.with_overrides(&["sac.target_entropy=-1.5".to_string()], "test").unwrap();
+    assert_eq!(o.sac.target_entropy, Some(-1.5));
+}
+
+#[test]
+fn resolved_config_round_trips_through_toml() {
+    let c = Config::embedded_default().unwrap();
+    let back = Config::from_toml(&c.to_toml(), "round trip").unwrap();
+    assert_eq!(c, back);
+}

@@ -1,0 +1,196 @@
+//! The trainer end to end through the `cspr` binary: it learns, it resumes bit-exactly after
+//! SIGKILL, and bad configs are refused before anything is written.
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn cspr() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cspr"));
+    c.env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cspr-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+}
+
+/// Columns of metrics.csv that depend on timing, not on the computation.
+fn is_timing(col: &str) -> bool {
+    col == "wall_s" || col.ends_with("_per_s") || col.starts_with("time_")
+}
+
+fn metrics_without_timing(p: &Path) -> Vec<Vec<String>> {
+    let mut r = csv::Reader::from_path(p).unwrap();
+    let headers: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    r.records()
+        .map(|rec| {
+            let rec = rec.unwrap();
+            headers.iter().zip(rec.iter()).filter(|(h, _)| !is_timing(h)).map(|(h, v)| format!("{h}={v}")).collect()
+        })
+        .collect()
+}
+
+/// A small CPU-backend run for the resume test: several checkpoints, updates from early on.
+const RESUME_SETS: &[&str] = &[
+    "train.backend=cpu",
+    "train.num_envs=4",
+    "train.updates_per_iter=2",
+    "train.batch_size=64",
+    "train.total_env_steps=6000",
+    "train.learning_starts=400",
+    "train.buffer_size=10000",
+    "train.episode_steps=300",
+    "train.log_interval=400",
+    "train.eval_interval=2000",
+    "train.checkpoint_interval=800",
+    "train.max_wall_s=0",
+    "sac.actor_hidden=[32,32]",
+    "sac.critic_hidden=[32,32]",
+    "task.episode_steps=200",
+    "eval.episodes=8",
+];
+
+fn train_cmd(out: &Path, sets: &[&str]) -> Command {
+    let mut c = cspr();
+    c.arg("train").arg("--out").arg(out).arg("--seed").arg("7");
+    for s in sets {
+        c.arg("--set").arg(s);
+    }
+    c.stdout(Stdio::null()).stderr(Stdio::piped());
+    c
+}
+
+#[test]
+fn sigkill_then_resume_matches_an_uninterrupted_run() {
+    let root = tmpdir("resume");
+    let a = root.join("a");
+    let b = root.join("b");
+    let out = train_cmd(&a, RESUME_SETS).output().unwrap();
+    assert!(out.status.success(), "reference run failed: {}", String::from_utf8_lossy(&out.stderr));
+
+    let mut child = train_cmd(&b, RESUME_SETS).spawn().unwrap();
+    let t0 = Instant::now();
+    // Kill as soon as the second checkpoint exists, so the run is cut mid-way.
+    loop {
+        let ckpts = std::fs::read_dir(&b).map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("ckpt-")).count()).unwrap_or(0);
+        if ckpts >= 2 || t0.elapsed() > Duration::from_secs(300) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let still_running = child.try_wait().unwrap().is_none();
+    child.kill().unwrap(); // SIGKILL
+    let _ = child.wait();
+    assert!(still_running, "the run ended before it could be killed; make it longer");
+    assert!(!b.join("policy.safetensors").exists(), "killed run must not have finished");
+
+    let out = cspr().arg("train").arg("--resume").arg(&b).stdout(Stdio::null()).stderr(Stdio::piped()).output().unwrap();
+    assert!(out.status.success(), "resume failed: {}", String::from_utf8_lossy(&out.stderr));
+
+    let pa = std::fs::read(a.join("policy.safetensors")).unwrap();
+    let pb = std::fs::read(b.join("policy.safetensors")).unwrap();
+    assert!(pa == pb, "resumed policy differs from the uninterrupted run's");
+    let ma = metrics_without_timing(&a.join("metrics.csv"));
+    let mb = metrics_without_timing(&b.join("metrics.csv"));
+    assert_eq!(ma.len(), mb.len(), "metrics rows differ in number");
+    assert_eq!(ma, mb, "metrics differ");
+    let ea = read_json(&a.join("eval.json"));
+    let eb = read_json(&b.join("eval.json"));
+    assert_eq!(ea["all"], eb["all"]);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_short_run_on_the_software_adapter_learns() {
+    let root = tmpdir("learn");
+    let dir = root.join("run");
+    let sets = [
+        "train.backend=gpu",
+        "train.num_envs=32",
+        "train.updates_per_iter=4",
+        "train.batch_size=256",
+        "train.total_env_steps=96000",
+        "train.learning_starts=3200",
+        "train.buffer_size=200000",
+        "train.episode_steps=400",
+        "train.log_interval=3200",
+        "train.eval_interval=3200",
+        "train.checkpoint_interval=0",
+        "train.max_wall_s=0",
+        "sac.actor_hidden=[64,64]",
+        "sac.critic_hidden=[64,64]",
+        "sac.lr_actor=1e-3",
+        "sac.lr_critic=1e-3",
+        "sac.lr_alpha=1e-3",
+        "task.episode_steps=800",
+        "eval.episodes=32",
+    ];
+    let out = train_cmd(&dir, &sets).output().unwrap();
+    assert!(out.status.success(), "training failed: {}", String::from_utf8_lossy(&out.stderr));
+    // The first evaluation ran before any update (learning starts later): the untrained policy.
+    let rows = cspr::metrics::read_metrics(&dir.join("metrics.csv")).unwrap();
+    let untrained = rows.iter().find_map(|r| r.eval_final_error).expect("an evaluation before learning");
+    assert_eq!(rows[0].updates, 0, "the first eval must precede learning");
+    let e = read_json(&dir.join("eval.json"));
+    let trained = e["all"]["final_error"].as_f64().unwrap();
+    let trained_mean = e["all"]["mean_error"].as_f64().unwrap();
+    eprintln!("final error: untrained {untrained:.4} m, trained {trained:.4} m (mean over episode {trained_mean:.4} m)");
+    assert!(trained < 0.5 * untrained, "trained {trained} m is not clearly below untrained {untrained} m");
+    for f in ["config.toml", "metrics.csv", "policy.safetensors", "eval.json", "eval_steps.csv"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    // The exported policy evaluates the same through `cspr eval`.
+    let out = cspr()
+        .args(["eval", "--json", "--episodes", "32", "--policy"])
+        .arg(dir.join("policy.safetensors"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
+    let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let again = ev["all"]["final_error"].as_f64().unwrap();
+    assert!((again - trained).abs() <= 1e-6 + 1e-4 * trained, "cspr eval {again} vs training's final eval {trained}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn config_errors_exit_2_and_write_nothing() {
+    let root = tmpdir("cfgerr");
+    let bad = root.join("bad.toml");
+    std::fs::write(&bad, "[train]\nnum_envz = 4\n").unwrap();
+    let dir = root.join("never");
+    let out = cspr().arg("train").arg("--config").arg(&bad).arg("--out").arg(&dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("num_envz") && err.contains("bad.toml"), "{err}");
+    assert!(!dir.exists(), "nothing may be written on a config error");
+
+    let out = cspr().args(["train", "--set", "task.dt=-0.1", "--out"]).arg(&dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("task.dt"));
+    assert!(!dir.exists());
+
+    let out = cspr().args(["train", "--set", "train.bogus=1", "--out"]).arg(&dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("train.bogus"));
+    assert!(!dir.exists());
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_run_directory_is_never_overwritten() {
+    let root = tmpdir("nooverwrite");
+    let dir = root.join("run");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("config.toml"), "precious").unwrap();
+    let out = cspr().args(["train", "--set", "train.total_env_steps=10", "--out"]).arg(&dir).output().unwrap();
+    assert!(!out.status.success());
+    assert_eq!(std::fs::read_to_string(dir.join("config.toml")).unwrap(), "precious");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -1,0 +1,231 @@
+//! Evaluation on a fixed, seeded set of start/target pairs: full episodes, batched, shared by
+//! learned policies and classical controllers (`cspr eval --policy` / `--controller pd`).
+use crate::config::{Config, ControlConfig};
+use crate::env::dynamics::{self, Params, V2};
+use crate::env::{rng, BatchedEnv, Input, ACT_DIM, OBS_DIM};
+use crate::sac::Actor;
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+
+/// What chooses the tensions during an evaluation.
+pub enum Driver<'a> {
+    /// The deterministic policy tanh(mean(s)).
+    Policy { actor: &'a Actor, device: &'a Device },
+    /// The computed-tension PD controller.
+    Pd(&'a ControlConfig),
+}
+
+impl Driver<'_> {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Driver::Policy { .. } => "sac",
+            Driver::Pd(_) => "pd",
+        }
+    }
+}
+
+/// Deterministic actions of an actor for a batch of observations.
+pub fn policy_actions(actor: &Actor, device: &Device, obs: &[f32]) -> Result<Vec<f32>> {
+    let n = obs.len() / OBS_DIM;
+    let t = Tensor::from_slice(obs, (n, OBS_DIM), device)?;
+    let a = actor.deterministic(&t)?;
+    Ok(a.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// The evaluation pairs: `episodes` start/target pairs drawn from the task's boxes with the
+/// evaluation seed (the same for every run, apart from the training seed).
+#[derive(Debug, Clone)]
+pub struct EvalSet {
+    pub starts: Vec<[f64; 2]>,
+    pub targets: Vec<[f64; 2]>,
+    /// Target can be held at rest within the tension range (NOTES.md), with `eval.hold_margin`.
+    pub holdable: Vec<bool>,
+}
+
+impl EvalSet {
+    pub fn from_config(cfg: &Config, episodes: usize, seed: u64) -> Self {
+        let prm = Params::from_config(cfg);
+        let mut set = EvalSet { starts: vec![], targets: vec![], holdable: vec![] };
+        for i in 0..episodes as u32 {
+            let (s, t) = rng::sample_pair(seed, i, 0, &prm);
+            set.starts.push([s.x, s.y]);
+            set.targets.push([t.x, t.y]);
+            set.holdable.push(dynamics::holdable(t, &prm, cfg.eval.hold_margin));
+        }
+        set
+    }
+    pub fn len(&self) -> usize {
+        self.starts.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.starts.is_empty()
+    }
+}
+
+/// Metrics over a subset of the episodes.
+#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+pub struct SubsetMetrics {
+    pub episodes: usize,
+    /// Mean distance to the target over the whole episode (m).
+    pub mean_error: f64,
+    /// Distance to the target averaged over the last `final_fraction` of the episode (m): mean, median.
+    pub final_error: f64,
+    pub final_error_median: f64,
+    /// Fraction of episodes whose final error is under `success_threshold`.
+    pub success_rate: f64,
+    /// Mean of the settle times (s) of the episodes that settle (error stays under the threshold).
+    pub settle_time_s: Option<f64>,
+    /// Fraction of episodes that settle.
+    pub settled_fraction: f64,
+    /// Largest tension applied (N).
+    pub peak_tension: f64,
+    /// Fraction of steps with a tension at 0 or t_hi.
+    pub at_limit_fraction: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub driver: String,
+    pub backend: String,
+    pub steps: u32,
+    pub dt: f64,
+    pub success_threshold: f64,
+    pub all: SubsetMetrics,
+    /// The targets that can be held at rest.
+    pub holdable: SubsetMetrics,
+    /// How many targets cannot be held at rest (reported, not hidden).
+    pub unholdable_count: usize,
+    /// Mean error over episodes at every step (the paper's Fig. 5); not in the JSON.
+    #[serde(skip)]
+    pub per_step_mean_error: Vec<f64>,
+    /// Per episode final error (m), in set order; not in the JSON.
+    #[serde(skip)]
+    pub final_errors: Vec<f64>,
+}
+
+/// Per-episode accumulators, streamed step by step.
+#[derive(Clone, Default)]
+struct EpisodeAcc {
+    sum_error: f64,
+    sum_final: f64,
+    last_above: Option<u32>,
+    peak_tension: f64,
+    at_limit_steps: u64,
+}
+
+/// Run every pair of `set` for one full episode on `env` (which must hold `set.len()` envs).
+pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set: &EvalSet) -> Result<EvalReport> {
+    let n = set.len();
+    anyhow::ensure!(env.num_envs() == n, "evaluation env holds {} envs, the set {}", env.num_envs(), n);
+    let prm = Params::from_config(cfg);
+    let steps = cfg.task.episode_steps;
+    let final_from = steps - ((steps as f64 * cfg.eval.final_fraction).ceil() as u32).clamp(1, steps);
+    let thr = cfg.eval.success_threshold;
+    let limit_tol = 1e-4 * prm.t_hi;
+    let mut obs = env.reset_to(&set.starts, &set.targets)?;
+    env.set_record_tension(true);
+    let mut acc = vec![EpisodeAcc::default(); n];
+    let mut per_step = Vec::with_capacity(steps as usize);
+    let mut starts_v: Vec<V2> = set.starts.iter().map(|s| V2::from(*s)).collect();
+    for (i, s) in starts_v.iter_mut().enumerate() {
+        // The controller's reference starts where the walls put the mass.
+        *s = rng::start_state(*s, V2::from(set.targets[i]), 0, &prm).p;
+    }
+    for k in 0..steps {
+        let out = match driver {
+            Driver::Policy { actor, device } => {
+                let actions = policy_actions(actor, device, &obs).context("policy inference")?;
+                env.step(Input::Actions(&actions))?
+            }
+            Driver::Pd(ctrl) => env.step_pd(ctrl)?,
+        };
+        let mut step_sum = 0.0;
+        for (i, a) in acc.iter_mut().enumerate() {
+            let e = out.error[i] as f64;
+            step_sum += e;
+            a.sum_error += e;
+            if k >= final_from {
+                a.sum_final += e;
+            }
+            if e >= thr {
+                a.last_above = Some(k);
+            }
+            for j in 0..ACT_DIM {
+                let t = out.tension[ACT_DIM * i + j] as f64;
+                a.peak_tension = a.peak_tension.max(t);
+            }
+            let t0 = out.tension[ACT_DIM * i] as f64;
+            let t1 = out.tension[ACT_DIM * i + 1] as f64;
+            let at = |t: f64| t <= limit_tol || t >= prm.t_hi - limit_tol;
+            if at(t0) || at(t1) {
+                a.at_limit_steps += 1;
+            }
+        }
+        per_step.push(step_sum / n as f64);
+        obs = out.obs.clone();
+    }
+    env.set_record_tension(false);
+    let final_n = (steps - final_from) as f64;
+    let final_errors: Vec<f64> = acc.iter().map(|a| a.sum_final / final_n).collect();
+    let subset = |keep: &dyn Fn(usize) -> bool| -> SubsetMetrics {
+        let idx: Vec<usize> = (0..n).filter(|&i| keep(i)).collect();
+        summarize(&idx, &acc, &final_errors, steps, prm.dt, thr)
+    };
+    let all = subset(&|_| true);
+    let holdable = subset(&|i| set.holdable[i]);
+    Ok(EvalReport {
+        driver: driver.name().into(),
+        backend: env.describe(),
+        steps,
+        dt: prm.dt,
+        success_threshold: thr,
+        all,
+        holdable,
+        unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
+        per_step_mean_error: per_step,
+        final_errors,
+    })
+}
+
+fn summarize(idx: &[usize], acc: &[EpisodeAcc], final_errors: &[f64], steps: u32, dt: f64, thr: f64) -> SubsetMetrics {
+    if idx.is_empty() {
+        return SubsetMetrics::default();
+    }
+    let m = idx.len() as f64;
+    let mut finals: Vec<f64> = idx.iter().map(|&i| final_errors[i]).collect();
+    finals.sort_by(f64::total_cmp);
+    let median = if finals.len() % 2 == 1 {
+        finals[finals.len() / 2]
+    } else {
+        0.5 * (finals[finals.len() / 2 - 1] + finals[finals.len() / 2])
+    };
+    let settle: Vec<f64> = idx
+        .iter()
+        .filter_map(|&i| match acc[i].last_above {
+            None => Some(0.0),
+            Some(k) if k + 1 < steps => Some((k + 1) as f64 * dt),
+            Some(_) => None,
+        })
+        .collect();
+    SubsetMetrics {
+        episodes: idx.len(),
+        mean_error: idx.iter().map(|&i| acc[i].sum_error / steps as f64).sum::<f64>() / m,
+        final_error: finals.iter().sum::<f64>() / m,
+        final_error_median: median,
+        success_rate: finals.iter().filter(|&&e| e < thr).count() as f64 / m,
+        settle_time_s: if settle.is_empty() { None } else { Some(settle.iter().sum::<f64>() / settle.len() as f64) },
+        settled_fraction: settle.len() as f64 / m,
+        peak_tension: idx.iter().map(|&i| acc[i].peak_tension).fold(0.0, f64::max),
+        at_limit_fraction: idx.iter().map(|&i| acc[i].at_limit_steps).sum::<u64>() as f64 / (m * steps as f64),
+    }
+}
+
+/// Write the per-step mean error (Fig. 5) as CSV: `step,time,mean_error`.
+pub fn write_per_step_csv(report: &EvalReport, path: &std::path::Path) -> Result<()> {
+    let mut text = String::from("step,time,mean_error\n");
+    for (k, e) in report.per_step_mean_error.iter().enumerate() {
+        text.push_str(&format!("{},{:.6},{:.9}\n", k + 1, (k + 1) as f64 * report.dt, e));
+    }
+    crate::checkpoint::write_atomic(path, text.as_bytes())
+}

@@ -1,0 +1,89 @@
+//! `metrics.csv`: one row per log interval, appended and flushed as the run goes.
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use std::fs::{File, OpenOptions};
+use std::path::{Path, PathBuf};
+
+/// One log row. Timing columns (`wall_s`, `*_per_s`, `time_*`) vary between machines and runs;
+/// every other column is a pure function of the config and seed.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct MetricsRow {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    pub updates_per_s: f64,
+    /// Mean reward per env step over the interval.
+    pub reward_mean: f64,
+    /// Mean undiscounted return of the episodes that ended in the interval (empty if none).
+    pub episode_return: Option<f64>,
+    /// Mean distance to the target over the interval's training steps (m).
+    pub train_error: f64,
+    pub critic_loss: Option<f64>,
+    pub actor_loss: Option<f64>,
+    pub alpha: Option<f64>,
+    /// -E[log pi(a|s)] of the latest update's batch.
+    pub entropy: Option<f64>,
+    pub q_mean: Option<f64>,
+    pub eval_mean_error: Option<f64>,
+    pub eval_final_error: Option<f64>,
+    pub eval_success: Option<f64>,
+    /// Actions with a NaN in the interval (replaced by 0 in the env).
+    pub invalid_actions: u64,
+    /// Seconds in each stage since the start of the run.
+    pub time_env_s: f64,
+    pub time_transfer_s: f64,
+    pub time_actor_s: f64,
+    pub time_update_s: f64,
+    pub time_eval_s: f64,
+    pub time_checkpoint_s: f64,
+}
+
+pub struct MetricsLog {
+    path: PathBuf,
+    writer: csv::Writer<File>,
+}
+
+impl MetricsLog {
+    /// Open for appending; with `keep_up_to`, rows past that many env steps (written after the
+    /// checkpoint being resumed) are dropped first, atomically.
+    pub fn open(path: &Path, keep_up_to: Option<u64>) -> Result<Self> {
+        if let Some(limit) = keep_up_to {
+            let rows = if path.exists() { read_metrics(path)? } else { vec![] };
+            let mut w = csv::Writer::from_writer(vec![]);
+            for r in rows.iter().filter(|r| r.env_steps <= limit) {
+                w.serialize(r)?;
+            }
+            let bytes = w.into_inner().context("metrics buffer")?;
+            crate::checkpoint::write_atomic(path, &bytes)?;
+        }
+        let header = std::fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .truncate(false)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        let writer = csv::WriterBuilder::new().has_headers(header).from_writer(file);
+        Ok(Self { path: path.to_path_buf(), writer })
+    }
+
+    pub fn write(&mut self, row: &MetricsRow) -> Result<()> {
+        self.writer.serialize(row).with_context(|| format!("cannot write {}", self.path.display()))?;
+        self.writer.flush().with_context(|| format!("cannot flush {}", self.path.display()))?;
+        Ok(())
+    }
+}
+
+pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
+    let mut r = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut rows = vec![];
+    for rec in r.deserialize() {
+        match rec {
+            Ok(row) => rows.push(row),
+            // A row cut short by a crash ends the file.
+            Err(_) => break,
+        }
+    }
+    Ok(rows)
+}

@@ -1,0 +1,214 @@
+//! `cspr plot`: training reward against env steps (mean and spread across the seeds of a group,
+//! the paper's Fig. 4) beside the evaluation error against the step of the episode (Fig. 5);
+//! groups drawn together compare settings (Fig. 6: Euler against RK4).
+use crate::metrics::read_metrics;
+use anyhow::{bail, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+/// One run directory's curves.
+pub struct RunCurves {
+    pub dir: PathBuf,
+    pub group: String,
+    /// (env_steps, reward_mean)
+    pub reward: Vec<(f64, f64)>,
+    /// (time s, mean error m) of the final evaluation.
+    pub eval_error: Vec<(f64, f64)>,
+}
+
+/// The group of a run: `group` in its run.json (the config's name), else its directory name
+/// with a trailing `seed-N` stripped to the parent's name.
+fn group_of(dir: &Path) -> String {
+    if let Ok(text) = std::fs::read_to_string(dir.join("run.json")) {
+        if let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
+            if let Some(g) = v.get("group").and_then(|g| g.as_str()) {
+                return g.to_string();
+            }
+        }
+    }
+    let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    if name.starts_with("seed-") {
+        if let Some(parent) = dir.parent().and_then(|p| p.file_name()) {
+            return parent.to_string_lossy().to_string();
+        }
+    }
+    name
+}
+
+pub fn load_run(dir: &Path) -> Result<RunCurves> {
+    let metrics = dir.join("metrics.csv");
+    if !metrics.exists() {
+        bail!("{} is not a run directory (no metrics.csv)", dir.display());
+    }
+    let rows = read_metrics(&metrics)?;
+    let reward = rows.iter().map(|r| (r.env_steps as f64, r.reward_mean)).collect();
+    let mut eval_error = vec![];
+    let steps = dir.join("eval_steps.csv");
+    if steps.exists() {
+        let mut rdr = csv::Reader::from_path(&steps).with_context(|| format!("cannot read {}", steps.display()))?;
+        for rec in rdr.records() {
+            let rec = rec.with_context(|| format!("malformed {}", steps.display()))?;
+            let t: f64 = rec.get(1).unwrap_or("nan").parse().unwrap_or(f64::NAN);
+            let e: f64 = rec.get(2).unwrap_or("nan").parse().unwrap_or(f64::NAN);
+            if t.is_finite() && e.is_finite() {
+                eval_error.push((t, e));
+            }
+        }
+    }
+    Ok(RunCurves { dir: dir.to_path_buf(), group: group_of(dir), reward, eval_error })
+}
+
+/// Mean and standard deviation across runs, point by point over the common length.
+fn band(curves: &[&Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let x = curves[0][i].0;
+            let ys: Vec<f64> = curves.iter().map(|c| c[i].1).collect();
+            let m = ys.iter().sum::<f64>() / ys.len() as f64;
+            let var = ys.iter().map(|y| (y - m) * (y - m)).sum::<f64>() / ys.len() as f64;
+            (x, m, var.sqrt())
+        })
+        .collect()
+}
+
+pub fn plot_runs(dirs: &[PathBuf], out: &Path) -> Result<()> {
+    if dirs.is_empty() {
+        bail!("plot needs at least one run directory");
+    }
+    let runs: Vec<RunCurves> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
+    let mut groups: BTreeMap<String, Vec<&RunCurves>> = BTreeMap::new();
+    for r in &runs {
+        groups.entry(r.group.clone()).or_default().push(r);
+    }
+    // ab_glyph needs the font registered once; a second registration is harmless.
+    let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let size = (1500u32, 560u32);
+    let tmp = out.with_extension(format!("tmp.{ext}"));
+    match ext.as_str() {
+        "png" => {
+            let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+            draw(&root, &groups)?;
+            root.present().map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+        }
+        "svg" => {
+            let root = SVGBackend::new(&tmp, size).into_drawing_area();
+            draw(&root, &groups)?;
+            root.present().map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+        }
+        _ => bail!("--out must end in .png or .svg, got {}", out.display()),
+    }
+    std::fs::rename(&tmp, out).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, groups: &BTreeMap<String, Vec<&RunCurves>>) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (left, right) = root.split_horizontally(760);
+    let reward_bands: Vec<(String, usize, Vec<(f64, f64, f64)>)> = groups
+        .iter()
+        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.reward).collect::<Vec<_>>())))
+        .collect();
+    let error_bands: Vec<(String, usize, Vec<(f64, f64, f64)>)> = groups
+        .iter()
+        .filter(|(_, runs)| runs.iter().all(|r| !r.eval_error.is_empty()))
+        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.eval_error).collect::<Vec<_>>())))
+        .collect();
+    panel(&left, "Training reward (mean ± std over seeds)", "environment steps", "mean reward per step", &reward_bands, false, 1.0)?;
+    panel(&right, "Evaluation error during the episode", "time in episode (s)", "mean distance to target (mm)", &error_bands, true, 1e3)?;
+    Ok(())
+}
+
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    bands: &[(String, usize, Vec<(f64, f64, f64)>)],
+    log_y: bool,
+    y_scale: f64,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e}");
+    let pts = bands.iter().flat_map(|b| b.2.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, m, s) in pts {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        let (lo, hi) = ((m - s) * y_scale, (m + s) * y_scale);
+        if log_y {
+            if m > 0.0 {
+                y0 = y0.min((m * y_scale).max(1e-6));
+                y1 = y1.max(hi);
+            }
+        } else {
+            y0 = y0.min(lo);
+            y1 = y1.max(hi);
+        }
+    }
+    if !(x0 < x1) {
+        x0 = 0.0;
+        x1 = x1.max(1.0);
+    }
+    if !(y0 < y1) {
+        y0 = if log_y { 1e-3 } else { 0.0 };
+        y1 = y0 + 1.0;
+    }
+    let pad = if log_y { 0.0 } else { 0.05 * (y1 - y0) };
+    let mut builder = ChartBuilder::on(area);
+    builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(48).y_label_area_size(70);
+    let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14), RGBColor(23, 190, 207)];
+    macro_rules! series {
+        ($chart:expr) => {{
+            let chart = &mut $chart;
+            chart
+                .configure_mesh()
+                .x_desc(xlabel)
+                .y_desc(ylabel)
+                .label_style(("sans-serif", 15))
+                .axis_desc_style(("sans-serif", 17))
+                .draw()
+                .map_err(err)?;
+            for (k, (name, nruns, b)) in bands.iter().enumerate() {
+                let c = colors[k % colors.len()];
+                if *nruns > 1 {
+                    let mut poly: Vec<(f64, f64)> = b.iter().map(|&(x, m, s)| (x, ((m + s) * y_scale).max(if log_y { y0 } else { f64::MIN }))).collect();
+                    poly.extend(b.iter().rev().map(|&(x, m, s)| (x, ((m - s) * y_scale).max(if log_y { y0 } else { f64::MIN }))));
+                    chart.draw_series(std::iter::once(Polygon::new(poly, c.mix(0.18)))).map_err(err)?;
+                }
+                let label = if *nruns > 1 { format!("{name} ({nruns} seeds)") } else { name.clone() };
+                chart
+                    .draw_series(LineSeries::new(b.iter().map(|&(x, m, _)| (x, (m * y_scale).max(if log_y { y0 } else { f64::MIN }))), c.stroke_width(2)))
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 15))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(err)?;
+        }};
+    }
+    if log_y {
+        let mut chart = builder.build_cartesian_2d(x0..x1, (y0 * 0.8..y1 * 1.25).log_scale()).map_err(err)?;
+        series!(chart);
+    } else {
+        let mut chart = builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad)).map_err(err)?;
+        series!(chart);
+    }
+    Ok(())
+}

@@ -21,6 +21,14 @@ fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
 }
 
+/// A safetensors file's header (as JSON, key order aside) and data bytes.
+fn safetensors_parts(p: &Path) -> (serde_json::Value, Vec<u8>) {
+    let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    (header, bytes[8 + n..].to_vec())
+}
+
 /// Columns of metrics.csv that depend on timing, not on the computation.
 fn is_timing(col: &str) -> bool {
     col == "wall_s" || col.ends_with("_per_s") || col.starts_with("time_")
@@ -94,9 +102,15 @@ fn sigkill_then_resume_matches_an_uninterrupted_run() {
     let out = cspr().arg("train").arg("--resume").arg(&b).stdout(Stdio::null()).stderr(Stdio::piped()).output().unwrap();
     assert!(out.status.success(), "resume failed: {}", String::from_utf8_lossy(&out.stderr));
 
-    let pa = std::fs::read(a.join("policy.safetensors")).unwrap();
-    let pb = std::fs::read(b.join("policy.safetensors")).unwrap();
-    assert!(pa == pb, "resumed policy differs from the uninterrupted run's");
+    let (ha, da) = safetensors_parts(&a.join("policy.safetensors"));
+    let (hb, db) = safetensors_parts(&b.join("policy.safetensors"));
+    assert!(da == db, "resumed policy weights differ from the uninterrupted run's");
+    assert_eq!(ha, hb, "policy headers differ");
+    for f in ["learner.safetensors", "replay.safetensors", "env.safetensors"] {
+        let (ha, da) = safetensors_parts(&a.join("ckpt-000000006000").join(f));
+        let (hb, db) = safetensors_parts(&b.join("ckpt-000000006000").join(f));
+        assert!(da == db && ha == hb, "final checkpoint {f} differs");
+    }
     let ma = metrics_without_timing(&a.join("metrics.csv"));
     let mb = metrics_without_timing(&b.join("metrics.csv"));
     assert_eq!(ma.len(), mb.len(), "metrics rows differ in number");

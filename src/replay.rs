@@ -1,1 +1,278 @@
-//! Replay buffer.
+//! Replay buffer: a preallocated ring of transitions `(obs, action, reward, next_obs,
+//! terminated)`, filled N at a time, sampled uniformly (with replacement) with its own seeded
+//! RNG, a fresh batch every call.
+//!
+//! Storage follows the training device:
+//! - CPU: the ring is host memory (`Vec<f32>`, which is the CPU device's memory); a sample
+//!   gathers the rows into fresh vectors that become the batch tensors without another copy
+//!   (`Tensor::from_vec`). This is the fastest CPU path: one gather, no index tensor, no
+//!   candle op dispatch.
+//! - other devices (CUDA): the ring is device tensors; pushes write with `slice_set`, samples
+//!   upload the indices and gather with `index_select`, so transitions never leave the device.
+//!
+//! The sampled indices depend only on the seed and the buffer length, so both storages give the
+//! same batches (tested).
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::sac::tensorfile::{get_rng, put_rng, TensorFile, TensorFileWriter};
+use crate::sac::Batch;
+
+/// Where the ring lives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RingStorage {
+    /// Host vectors (the CPU device's memory).
+    Host,
+    /// Tensors on the device.
+    Device,
+}
+
+enum Ring {
+    Host { cols: [Vec<f32>; 5] },
+    Device { cols: [Tensor; 5] },
+}
+
+/// The preallocated ring buffer.
+pub struct ReplayBuffer {
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+    ring: Ring,
+    /// Next row written.
+    pos: usize,
+    len: usize,
+    rng: ChaCha8Rng,
+}
+
+const FORMAT_KEY: &str = "cspr.format";
+const FORMAT: &str = "cspr-replay-v1";
+const NAMES: [&str; 5] = ["obs", "action", "reward", "next_obs", "terminated"];
+
+impl ReplayBuffer {
+    /// An empty buffer of `capacity` transitions on `device` (host ring on the CPU, device
+    /// tensors elsewhere); sampling is seeded by `seed`.
+    pub fn new(capacity: usize, obs_dim: usize, act_dim: usize, device: &Device, seed: u64) -> Result<Self> {
+        let storage = if device.is_cpu() { RingStorage::Host } else { RingStorage::Device };
+        Self::with_storage(capacity, obs_dim, act_dim, device, seed, storage)
+    }
+
+    /// Like [`ReplayBuffer::new`] with the storage chosen explicitly.
+    pub fn with_storage(
+        capacity: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        device: &Device,
+        seed: u64,
+        storage: RingStorage,
+    ) -> Result<Self> {
+        ensure!(capacity > 0, "replay capacity must be positive");
+        ensure!(obs_dim > 0 && act_dim > 0, "replay obs_dim and act_dim must be positive");
+        let widths = [obs_dim, act_dim, 1, obs_dim, 1];
+        let ring = match storage {
+            RingStorage::Host => Ring::Host { cols: widths.map(|w| vec![0.0f32; capacity * w]) },
+            RingStorage::Device => {
+                let mk = |w: usize| -> Result<Tensor> {
+                    let t = if w == 1 {
+                        Tensor::zeros(capacity, DType::F32, device)?
+                    } else {
+                        Tensor::zeros((capacity, w), DType::F32, device)?
+                    };
+                    Ok(t)
+                };
+                Ring::Device { cols: [mk(obs_dim)?, mk(act_dim)?, mk(1)?, mk(obs_dim)?, mk(1)?] }
+            }
+        };
+        Ok(Self { capacity, obs_dim, act_dim, device: device.clone(), ring, pos: 0, len: 0, rng: ChaCha8Rng::seed_from_u64(seed) })
+    }
+
+    fn widths(&self) -> [usize; 5] {
+        [self.obs_dim, self.act_dim, 1, self.obs_dim, 1]
+    }
+
+    /// Transitions stored (at most the capacity).
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Next row to be written.
+    pub fn position(&self) -> usize {
+        self.pos
+    }
+
+    pub fn storage(&self) -> RingStorage {
+        match self.ring {
+            Ring::Host { .. } => RingStorage::Host,
+            Ring::Device { .. } => RingStorage::Device,
+        }
+    }
+
+    /// Inserts N transitions at once (row-major `obs: [N, obs_dim]`, `action: [N, act_dim]`,
+    /// `reward: [N]`, `next_obs: [N, obs_dim]`, `terminated: [N]` of 0 or 1), overwriting the
+    /// oldest. With N above the capacity only the last `capacity` are kept.
+    pub fn push_batch(&mut self, obs: &[f32], action: &[f32], reward: &[f32], next_obs: &[f32], terminated: &[f32]) -> Result<()> {
+        let n = reward.len();
+        let data = [obs, action, reward, next_obs, terminated];
+        for ((name, d), w) in NAMES.iter().zip(&data).zip(self.widths()) {
+            ensure!(d.len() == n * w, "push_batch: {name} has {} values, expected {n} x {w} = {}", d.len(), n * w);
+        }
+        if let Some(i) = terminated.iter().position(|&t| t != 0.0 && t != 1.0) {
+            bail!("push_batch: terminated[{i}] = {} (must be 0 or 1)", terminated[i]);
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        // Keep the last `capacity` rows.
+        let skip = n.saturating_sub(self.capacity);
+        let rows = n - skip;
+        let start = (self.pos + skip) % self.capacity;
+        // Up to two contiguous segments: [start, min(cap, start + rows)), then from 0.
+        let first = rows.min(self.capacity - start);
+        let segments = [(start, skip, first), (0, skip + first, rows - first)];
+        let widths = self.widths();
+        for (dst_row, src_row, count) in segments {
+            if count == 0 {
+                continue;
+            }
+            match &mut self.ring {
+                Ring::Host { cols } => {
+                    for ((col, d), w) in cols.iter_mut().zip(&data).zip(widths) {
+                        col[dst_row * w..(dst_row + count) * w].copy_from_slice(&d[src_row * w..(src_row + count) * w]);
+                    }
+                }
+                Ring::Device { cols } => {
+                    for ((col, d), w) in cols.iter().zip(&data).zip(widths) {
+                        let part = &d[src_row * w..(src_row + count) * w];
+                        let src = if w == 1 {
+                            Tensor::from_slice(part, count, &self.device)?
+                        } else {
+                            Tensor::from_slice(part, (count, w), &self.device)?
+                        };
+                        col.slice_set(&src, 0, dst_row)?;
+                    }
+                }
+            }
+        }
+        self.pos = (self.pos + n) % self.capacity;
+        self.len = (self.len + rows).min(self.capacity);
+        Ok(())
+    }
+
+    /// A batch of `batch_size` transitions drawn uniformly with replacement.
+    pub fn sample(&mut self, batch_size: usize) -> Result<Batch> {
+        ensure!(self.len > 0, "cannot sample from an empty replay buffer");
+        ensure!(batch_size > 0, "batch size must be positive");
+        let len = self.len;
+        let idx: Vec<u32> = (0..batch_size).map(|_| self.rng.random_range(0..len) as u32).collect();
+        let widths = self.widths();
+        let t: [Tensor; 5] = match &self.ring {
+            Ring::Host { cols } => {
+                let mut out = Vec::with_capacity(5);
+                for (col, w) in cols.iter().zip(widths) {
+                    let mut v = Vec::with_capacity(batch_size * w);
+                    for &i in &idx {
+                        let i = i as usize;
+                        v.extend_from_slice(&col[i * w..(i + 1) * w]);
+                    }
+                    out.push(if w == 1 {
+                        Tensor::from_vec(v, batch_size, &self.device)?
+                    } else {
+                        Tensor::from_vec(v, (batch_size, w), &self.device)?
+                    });
+                }
+                out.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))?
+            }
+            Ring::Device { cols } => {
+                let it = Tensor::from_vec(idx, batch_size, &self.device)?;
+                let mut out = Vec::with_capacity(5);
+                for col in cols {
+                    out.push(col.index_select(&it, 0)?);
+                }
+                out.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))?
+            }
+        };
+        let [obs, action, reward, next_obs, terminated] = t;
+        Ok(Batch { obs, action, reward, next_obs, terminated })
+    }
+
+    /// Saves contents, ring position, length and RNG state (safetensors), bit-exact.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut w = TensorFileWriter::default();
+        let widths = self.widths();
+        match &self.ring {
+            Ring::Host { cols } => {
+                for ((name, col), wd) in NAMES.iter().zip(cols).zip(widths) {
+                    w.f32_slice(name, &[self.capacity, wd], col);
+                }
+            }
+            Ring::Device { cols } => {
+                for ((name, col), wd) in NAMES.iter().zip(cols).zip(widths) {
+                    w.f32(name, &col.reshape((self.capacity, wd))?)?;
+                }
+            }
+        }
+        w.u64s("pos_len", &[self.pos as u64, self.len as u64]);
+        put_rng(&mut w, "rng", &self.rng);
+        let mut meta = HashMap::new();
+        meta.insert(FORMAT_KEY.to_string(), FORMAT.to_string());
+        meta.insert("capacity".to_string(), self.capacity.to_string());
+        meta.insert("obs_dim".to_string(), self.obs_dim.to_string());
+        meta.insert("act_dim".to_string(), self.act_dim.to_string());
+        w.write(path, Some(meta)).with_context(|| format!("saving the replay buffer to {}", path.display()))
+    }
+
+    /// Loads a buffer written by [`ReplayBuffer::save`] onto `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let f = TensorFile::read(path)?;
+        let p = path.display();
+        let meta = f.metadata();
+        match meta.get(FORMAT_KEY) {
+            Some(v) if v == FORMAT => {}
+            other => bail!("{p}: metadata {FORMAT_KEY} is {other:?}, expected {FORMAT:?} (not a replay buffer)"),
+        }
+        let get = |k: &str| -> Result<usize> {
+            meta.get(k)
+                .with_context(|| format!("{p}: metadata {k} missing"))?
+                .parse()
+                .with_context(|| format!("{p}: metadata {k}"))
+        };
+        let (capacity, obs_dim, act_dim) = (get("capacity")?, get("obs_dim")?, get("act_dim")?);
+        let mut rb = Self::new(capacity, obs_dim, act_dim, device, 0)?;
+        let widths = rb.widths();
+        let mut cols = Vec::with_capacity(5);
+        for (name, w) in NAMES.iter().zip(widths) {
+            cols.push(f.f32_vec(name, &[capacity, w])?);
+        }
+        let pl = f.u64s("pos_len", 2)?;
+        let (pos, len) = (pl[0] as usize, pl[1] as usize);
+        ensure!(pos < capacity && len <= capacity, "{p}: position {pos} / length {len} outside capacity {capacity}");
+        ensure!(len == capacity || pos == len, "{p}: position {pos} inconsistent with length {len}");
+        rb.ring = match rb.ring {
+            Ring::Host { .. } => Ring::Host { cols: cols.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? },
+            Ring::Device { .. } => {
+                let mut t = Vec::with_capacity(5);
+                for (c, w) in cols.into_iter().zip(widths) {
+                    t.push(if w == 1 { Tensor::from_vec(c, capacity, device)? } else { Tensor::from_vec(c, (capacity, w), device)? });
+                }
+                Ring::Device { cols: t.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? }
+            }
+        };
+        rb.pos = pos;
+        rb.len = len;
+        rb.rng = get_rng(&f, "rng").with_context(|| format!("{p}: rng"))?;
+        Ok(rb)
+    }
+}

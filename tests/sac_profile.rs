@@ -1,0 +1,54 @@
+//! Per-phase timing of one SAC update (ignored; a development aid):
+//! `RAYON_NUM_THREADS=1 cargo test --release --test sac_profile -- --ignored --nocapture`
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use cspr::bench_sac::bench_setup;
+use cspr::sac::{losses, SacConfig};
+
+#[test]
+#[ignore]
+fn phases() {
+    let b: usize = std::env::var("CSPR_PROFILE_BATCH").ok().and_then(|s| s.parse().ok()).unwrap_or(4096);
+    let dev = Device::Cpu;
+    let cfg = SacConfig::default();
+    let (mut learner, mut rb) = bench_setup(b, &dev, &cfg).unwrap();
+    for _ in 0..2 {
+        learner.update(&rb.sample(b).unwrap()).unwrap();
+    }
+    let n = 10;
+    let batch = rb.sample(b).unwrap();
+    let eps = Tensor::randn(0f32, 1.0, (b, 2), &dev).unwrap();
+    let t = |name: &str, f: &mut dyn FnMut()| {
+        f();
+        let t0 = Instant::now();
+        for _ in 0..n {
+            f();
+        }
+        println!("{name:>24}: {:8.3} ms", t0.elapsed().as_secs_f64() / n as f64 * 1e3);
+    };
+    let (actor, critic, target) = (learner.actor().clone(), learner.critic().clone(), learner.critic_target().clone());
+    t("sample", &mut || {
+        rb.sample(b).unwrap();
+    });
+    t("actor forward", &mut || {
+        actor.head(&batch.obs).unwrap();
+    });
+    t("critic forward", &mut || {
+        critic.forward(&batch.obs, &batch.action).unwrap();
+    });
+    t("critic target", &mut || {
+        losses::critic_target(&actor, &target, &batch, &eps, 0.5, 0.99).unwrap();
+    });
+    let y = losses::critic_target(&actor, &target, &batch, &eps, 0.5, 0.99).unwrap();
+    t("critic loss+grad", &mut || {
+        losses::critic_loss(&critic, &batch, &y).unwrap();
+    });
+    t("actor loss+grad", &mut || {
+        losses::actor_loss(&actor, &critic, &batch.obs, &eps, 0.5).unwrap();
+    });
+    t("update", &mut || {
+        learner.update(&batch).unwrap();
+    });
+    println!("update flops {:.3} GFLOP", learner.update_flops(b) / 1e9);
+}

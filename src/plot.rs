@@ -165,6 +165,7 @@ where
         y1 = y0 + 1.0;
     }
     let pad = if log_y { 0.0 } else { 0.05 * (y1 - y0) };
+    let big_x = x1 >= 1000.0;
     let mut builder = ChartBuilder::on(area);
     builder.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(48).y_label_area_size(70);
     let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14), RGBColor(23, 190, 207)];
@@ -173,6 +174,8 @@ where
             let chart = &mut $chart;
             chart
                 .configure_mesh()
+                .x_label_formatter(&|x| if big_x { si(*x) } else { format!("{x:.1}") })
+                .y_label_formatter(&|y| format!("{}", trim(*y)))
                 .x_desc(xlabel)
                 .y_desc(ylabel)
                 .label_style(("sans-serif", 15))
@@ -211,4 +214,17 @@ where
         series!(chart);
     }
     Ok(())
+}
+
+/// 1200 -> "1.2k", 3000000 -> "3M".
+fn si(x: f64) -> String {
+    let (v, unit) = if x.abs() >= 1e6 { (x / 1e6, "M") } else if x.abs() >= 1e3 { (x / 1e3, "k") } else { (x, "") };
+    format!("{}{unit}", trim(v))
+}
+
+/// A tick value without trailing zeros.
+fn trim(v: f64) -> String {
+    let s = format!("{v:.3}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" { "0".into() } else { s.to_string() }
 }

@@ -131,7 +131,7 @@ fn a_short_run_on_the_software_adapter_learns() {
         "train.updates_per_iter=4",
         "train.batch_size=256",
         "train.total_env_steps=96000",
-        "train.learning_starts=3200",
+        "train.learning_starts=6400",
         "train.buffer_size=200000",
         "train.episode_steps=400",
         "train.log_interval=3200",
@@ -170,6 +170,20 @@ fn a_short_run_on_the_software_adapter_learns() {
     let ev: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let again = ev["all"]["final_error"].as_f64().unwrap();
     assert!((again - trained).abs() <= 1e-6 + 1e-4 * trained, "cspr eval {again} vs training's final eval {trained}");
+    // Plots of the run: PNG and SVG.
+    for ext in ["png", "svg"] {
+        let fig = root.join(format!("fig.{ext}"));
+        let out = cspr().arg("plot").arg(&dir).arg("--out").arg(&fig).output().unwrap();
+        assert!(out.status.success(), "plot failed: {}", String::from_utf8_lossy(&out.stderr));
+        let bytes = std::fs::read(&fig).unwrap();
+        if ext == "png" {
+            assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+            assert!(bytes.len() > 20_000, "a PNG of {} bytes holds no plot", bytes.len());
+        } else {
+            let text = String::from_utf8(bytes).unwrap();
+            assert!(text.contains("<svg") && text.contains("environment steps") && text.contains("polyline"));
+        }
+    }
     let _ = std::fs::remove_dir_all(&root);
 }
 

@@ -1,0 +1,85 @@
+//! The exported policy runs from its documented format alone: a forward pass written here from
+//! the README's description (raw safetensors, f64) gives the trainer's deterministic actions.
+use candle_core::{Device, Tensor};
+use cspr::config::Config;
+use cspr::env::{ACT_DIM, OBS_DIM};
+use cspr::sac::{Actor, Learner};
+use rand::{Rng, SeedableRng};
+
+/// README "Policy export": h = relu(W h + b) for actor.fc0, actor.fc1, ...; mean = actor.mean;
+/// action = tanh(mean).
+fn documented_forward(bytes: &[u8], obs: &[f64]) -> Vec<f64> {
+    let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
+    let get = |name: &str| {
+        let t = st.tensor(name).unwrap();
+        assert_eq!(t.dtype(), safetensors::Dtype::F32, "{name}");
+        let v: Vec<f64> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect();
+        (t.shape().to_vec(), v)
+    };
+    let dense = |name: &str, x: &[f64]| -> Vec<f64> {
+        let (ws, w) = get(&format!("{name}.weight"));
+        let (_, b) = get(&format!("{name}.bias"));
+        assert_eq!(ws[1], x.len(), "{name}: [out, in]");
+        (0..ws[0]).map(|o| b[o] + (0..ws[1]).map(|i| w[o * ws[1] + i] * x[i]).sum::<f64>()).collect()
+    };
+    let mut h = obs.to_vec();
+    let mut l = 0;
+    while st.tensor(&format!("actor.fc{l}.weight")).is_ok() {
+        h = dense(&format!("actor.fc{l}"), &h).into_iter().map(|v| v.max(0.0)).collect();
+        l += 1;
+    }
+    assert!(l >= 1, "no hidden layers found under the documented names");
+    dense("actor.mean", &h).into_iter().map(f64::tanh).collect()
+}
+
+#[test]
+fn export_round_trips_and_matches_the_documented_forward_pass() {
+    let cfg = Config::embedded_default().unwrap();
+    let mut sac = cfg.sac.clone();
+    sac.actor_hidden = vec![48, 32];
+    let dev = Device::Cpu;
+    let learner = Learner::new(OBS_DIM, ACT_DIM, &sac, &dev, 3).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.safetensors");
+    let meta = cspr::trainer::policy_metadata(&cfg);
+    learner.export_actor(&path, meta.clone()).unwrap();
+
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let n = 64;
+    let obs: Vec<f32> = (0..n * OBS_DIM).map(|_| rng.random_range(-1.5f32..1.5)).collect();
+    let x = Tensor::from_slice(&obs, (n, OBS_DIM), &dev).unwrap();
+    let trained: Vec<f32> = learner.actor().deterministic(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+
+    let (loaded, loaded_meta) = Actor::load_exported(&path, &dev).unwrap();
+    let again: Vec<f32> = loaded.deterministic(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(trained, again, "the loaded actor must give the trainer's actions exactly");
+    for (k, v) in &meta {
+        assert_eq!(loaded_meta.get(k), Some(v), "metadata {k}");
+    }
+
+    let bytes = std::fs::read(&path).unwrap();
+    for i in 0..n {
+        let o: Vec<f64> = obs[i * OBS_DIM..(i + 1) * OBS_DIM].iter().map(|&v| v as f64).collect();
+        let a = documented_forward(&bytes, &o);
+        for j in 0..ACT_DIM {
+            let d = (a[j] - trained[i * ACT_DIM + j] as f64).abs();
+            assert!(d < 1e-5, "env {i} dim {j}: documented {} vs trainer {}", a[j], trained[i * ACT_DIM + j]);
+        }
+    }
+}
+
+#[test]
+fn malformed_policy_files_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.safetensors");
+    std::fs::write(&p, b"not a safetensors file").unwrap();
+    assert!(Actor::load_exported(&p, &Device::Cpu).is_err());
+    assert!(Actor::load_exported(&dir.path().join("missing.safetensors"), &Device::Cpu).is_err());
+    // A learner checkpoint is not a policy export.
+    let cfg = Config::default();
+    let l = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &Device::Cpu, 0).unwrap();
+    let ck = dir.path().join("learner.safetensors");
+    l.save(&ck).unwrap();
+    let err = Actor::load_exported(&ck, &Device::Cpu).err().expect("a checkpoint is not an export");
+    assert!(format!("{err:#}").contains(ck.to_str().unwrap()));
+}

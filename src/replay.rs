@@ -53,6 +53,17 @@ pub struct ReplayBuffer {
 const FORMAT_KEY: &str = "cspr.format";
 const FORMAT: &str = "cspr-replay-v1";
 const NAMES: [&str; 5] = ["obs", "action", "reward", "next_obs", "terminated"];
+/// Columns stored as `[N]` rather than `[N, width]`.
+const SCALAR: [bool; 5] = [false, false, true, false, true];
+
+/// `[rows]` for the scalar columns, `[rows, width]` for the others.
+fn col_shape(col: usize, rows: usize, width: usize) -> Vec<usize> {
+    if SCALAR[col] {
+        vec![rows]
+    } else {
+        vec![rows, width]
+    }
+}
 
 impl ReplayBuffer {
     /// An empty buffer of `capacity` transitions on `device` (host ring on the CPU, device
@@ -77,15 +88,8 @@ impl ReplayBuffer {
         let ring = match storage {
             RingStorage::Host => Ring::Host { cols: widths.map(|w| vec![0.0f32; capacity * w]) },
             RingStorage::Device => {
-                let mk = |w: usize| -> Result<Tensor> {
-                    let t = if w == 1 {
-                        Tensor::zeros(capacity, DType::F32, device)?
-                    } else {
-                        Tensor::zeros((capacity, w), DType::F32, device)?
-                    };
-                    Ok(t)
-                };
-                Ring::Device { cols: [mk(obs_dim)?, mk(act_dim)?, mk(1)?, mk(obs_dim)?, mk(1)?] }
+                let mk = |c: usize| Tensor::zeros(col_shape(c, capacity, widths[c]), DType::F32, device);
+                Ring::Device { cols: [mk(0)?, mk(1)?, mk(2)?, mk(3)?, mk(4)?] }
             }
         };
         Ok(Self { capacity, obs_dim, act_dim, device: device.clone(), ring, pos: 0, len: 0, rng: ChaCha8Rng::seed_from_u64(seed) })
@@ -154,13 +158,9 @@ impl ReplayBuffer {
                     }
                 }
                 Ring::Device { cols } => {
-                    for ((col, d), w) in cols.iter().zip(&data).zip(widths) {
+                    for (c, ((col, d), w)) in cols.iter().zip(&data).zip(widths).enumerate() {
                         let part = &d[src_row * w..(src_row + count) * w];
-                        let src = if w == 1 {
-                            Tensor::from_slice(part, count, &self.device)?
-                        } else {
-                            Tensor::from_slice(part, (count, w), &self.device)?
-                        };
+                        let src = Tensor::from_slice(part, col_shape(c, count, w), &self.device)?;
                         col.slice_set(&src, 0, dst_row)?;
                     }
                 }
@@ -181,17 +181,13 @@ impl ReplayBuffer {
         let t: [Tensor; 5] = match &self.ring {
             Ring::Host { cols } => {
                 let mut out = Vec::with_capacity(5);
-                for (col, w) in cols.iter().zip(widths) {
+                for (c, (col, w)) in cols.iter().zip(widths).enumerate() {
                     let mut v = Vec::with_capacity(batch_size * w);
                     for &i in &idx {
                         let i = i as usize;
                         v.extend_from_slice(&col[i * w..(i + 1) * w]);
                     }
-                    out.push(if w == 1 {
-                        Tensor::from_vec(v, batch_size, &self.device)?
-                    } else {
-                        Tensor::from_vec(v, (batch_size, w), &self.device)?
-                    });
+                    out.push(Tensor::from_vec(v, col_shape(c, batch_size, w), &self.device)?);
                 }
                 out.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))?
             }
@@ -264,8 +260,8 @@ impl ReplayBuffer {
             Ring::Host { .. } => Ring::Host { cols: cols.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? },
             Ring::Device { .. } => {
                 let mut t = Vec::with_capacity(5);
-                for (c, w) in cols.into_iter().zip(widths) {
-                    t.push(if w == 1 { Tensor::from_vec(c, capacity, device)? } else { Tensor::from_vec(c, (capacity, w), device)? });
+                for (c, (v, w)) in cols.into_iter().zip(widths).enumerate() {
+                    t.push(Tensor::from_vec(v, col_shape(c, capacity, w), device)?);
                 }
                 Ring::Device { cols: t.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? }
             }

@@ -1,0 +1,455 @@
+//! The learner: Polyak arithmetic, the temperature, reproducibility, kernel paths, NaN guards,
+//! bit-exact checkpoint round trips and resume, malformed files, actor export.
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use cspr::replay::ReplayBuffer;
+use cspr::sac::networks::Dense;
+use cspr::sac::{Activation, Actor, Batch, Kernels, Learner, Mlp, SacConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const O: usize = 4;
+const A: usize = 2;
+
+fn small_cfg() -> SacConfig {
+    SacConfig { actor_hidden: vec![16, 16], critic_hidden: vec![16, 12], lr_actor: 1e-3, lr_critic: 1e-3, lr_alpha: 1e-3, ..Default::default() }
+}
+
+fn random_batch(rng: &mut ChaCha8Rng, b: usize) -> Batch {
+    let dev = Device::Cpu;
+    let mut u = |n: usize, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..hi)).collect() };
+    let obs = u(b * O, -1.0, 1.0);
+    let action = u(b * A, -1.0, 1.0);
+    let reward = u(b, -1.0, 1.0);
+    let next_obs = u(b * O, -1.0, 1.0);
+    let terminated: Vec<f32> = u(b, 0.0, 1.0).iter().map(|&x| if x < 0.2 { 1.0 } else { 0.0 }).collect();
+    Batch {
+        obs: Tensor::from_vec(obs, (b, O), &dev).unwrap(),
+        action: Tensor::from_vec(action, (b, A), &dev).unwrap(),
+        reward: Tensor::from_vec(reward, b, &dev).unwrap(),
+        next_obs: Tensor::from_vec(next_obs, (b, O), &dev).unwrap(),
+        terminated: Tensor::from_vec(terminated, b, &dev).unwrap(),
+    }
+}
+
+/// Every state tensor as raw bits.
+fn state_bits(l: &Learner) -> Vec<(String, Vec<u32>)> {
+    l.state_tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+        .collect()
+}
+
+fn assert_same_state(a: &Learner, b: &Learner) {
+    let (sa, sb) = (state_bits(a), state_bits(b));
+    assert_eq!(sa.len(), sb.len());
+    for ((na, va), (nb, vb)) in sa.iter().zip(&sb) {
+        assert_eq!(na, nb);
+        assert!(va == vb, "tensor {na} differs");
+    }
+    assert_eq!(a.updates(), b.updates());
+    let (oa, ob) = (a.optimizers(), b.optimizers());
+    assert_eq!((oa.0.step, oa.1.step, oa.2.step), (ob.0.step, ob.1.step, ob.2.step));
+}
+
+fn mlp(values: &[(Vec<f32>, Vec<f32>)], shapes: &[(usize, usize)], k: Kernels) -> Mlp {
+    let layers = values
+        .iter()
+        .zip(shapes)
+        .map(|((w, b), &(i, o))| Dense {
+            weight: Tensor::from_vec(w.clone(), (1, i, o), &Device::Cpu).unwrap(),
+            bias: Tensor::from_vec(b.clone(), (1, 1, o), &Device::Cpu).unwrap(),
+        })
+        .collect();
+    Mlp::from_layers(layers, Activation::Relu, k).unwrap()
+}
+
+#[test]
+fn polyak_update_is_the_convex_combination() {
+    let shapes = [(2, 3), (3, 1)];
+    let t_vals = vec![(vec![1.0, -2.0, 3.0, 0.5, 0.25, -8.0], vec![0.1, 0.2, 0.3]), (vec![1.0, 2.0, 3.0], vec![-1.0])];
+    let s_vals = vec![(vec![0.0, 2.0, -3.0, 4.5, 1.25, 8.0], vec![-0.1, 0.6, 0.3]), (vec![-1.0, 0.0, 7.0], vec![3.0])];
+    for k in [Kernels::CpuFused, Kernels::Generic] {
+        for tau in [0.005f64, 0.25, 1.0, 0.0] {
+            let mut target = mlp(&t_vals, &shapes, k);
+            let source = mlp(&s_vals, &shapes, k);
+            target.polyak_from(&source, tau).unwrap();
+            let (keep, take) = ((1.0 - tau) as f32, tau as f32);
+            for (l, (tv, sv)) in t_vals.iter().zip(&s_vals).enumerate() {
+                let got_w = target.params()[2 * l].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let got_b = target.params()[2 * l + 1].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let want_w: Vec<f32> = tv.0.iter().zip(&sv.0).map(|(t, s)| t * keep + s * take).collect();
+                let want_b: Vec<f32> = tv.1.iter().zip(&sv.1).map(|(t, s)| t * keep + s * take).collect();
+                assert_eq!(got_w, want_w, "{k:?} tau {tau}");
+                assert_eq!(got_b, want_b, "{k:?} tau {tau}");
+            }
+            if tau == 1.0 {
+                assert_eq!(target.params()[0].to_vec3::<f32>().unwrap(), source.params()[0].to_vec3::<f32>().unwrap());
+            }
+            // The source is untouched.
+            assert_eq!(source.params()[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), s_vals[0].0);
+        }
+    }
+}
+
+#[test]
+fn target_critics_follow_by_polyak_every_interval() {
+    let cfg = SacConfig { target_update_interval: 2, tau: 0.5, ..small_cfg() };
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let target_w = |l: &Learner| l.critic_target().mlp().params()[0].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let critic_w = |l: &Learner| l.critic().mlp().params()[0].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(target_w(&l), critic_w(&l), "targets start as copies");
+    for i in 0..4 {
+        let before = target_w(&l);
+        l.update(&random_batch(&mut rng, 32)).unwrap();
+        let (after, c) = (target_w(&l), critic_w(&l));
+        if i % 2 == 0 {
+            let want: Vec<f32> = before.iter().zip(&c).map(|(t, s)| t * 0.5 + s * 0.5).collect();
+            assert_eq!(after, want, "update {i}");
+        } else {
+            assert_eq!(after, before, "update {i}: no target update");
+        }
+    }
+}
+
+#[test]
+fn alpha_moves_toward_the_target_entropy() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let batches: Vec<Batch> = (0..15).map(|_| random_batch(&mut rng, 64)).collect();
+    // Default target -dim(A) = -2: the initial policy's entropy is far above, alpha falls.
+    let cfg = SacConfig { lr_alpha: 1e-2, ..small_cfg() };
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 3).unwrap();
+    assert_eq!(l.target_entropy(), -2.0);
+    let mut last = l.alpha().unwrap();
+    for b in &batches {
+        let s = l.update(b).unwrap();
+        assert!(s.entropy > -2.0);
+        let a = l.alpha().unwrap();
+        assert!(a < last, "alpha {a} did not fall from {last}");
+        last = a;
+    }
+    // A target above any reachable entropy (max 2 ln 2 on [-1, 1]^2): alpha rises.
+    let cfg = SacConfig { lr_alpha: 1e-2, target_entropy: Some(3.0), ..small_cfg() };
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 3).unwrap();
+    let mut last = l.alpha().unwrap();
+    for b in &batches {
+        l.update(b).unwrap();
+        let a = l.alpha().unwrap();
+        assert!(a > last, "alpha {a} did not rise from {last}");
+        last = a;
+    }
+    // Fixed alpha.
+    let cfg = SacConfig { auto_alpha: false, alpha_init: 0.2, ..small_cfg() };
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 3).unwrap();
+    for b in &batches {
+        let s = l.update(b).unwrap();
+        assert_eq!(s.alpha_loss, 0.0);
+        assert!((s.alpha - 0.2).abs() < 1e-6);
+    }
+    assert!((l.alpha().unwrap() - 0.2).abs() < 1e-6);
+    assert_eq!(l.optimizers().2.step, 0);
+}
+
+#[test]
+fn the_same_seed_gives_identical_results_and_another_seed_does_not() {
+    let cfg = small_cfg();
+    let run = |seed: u64| {
+        let mut l = Learner::new(O, A, &cfg, &Device::Cpu, seed).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut stats = vec![];
+        for _ in 0..5 {
+            stats.push(l.update(&random_batch(&mut rng, 48)).unwrap());
+        }
+        let obs = random_batch(&mut rng, 5).obs;
+        let a = l.act(&obs, false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        (l, stats, a)
+    };
+    let (a, sa, aa) = run(17);
+    let (b, sb, ab) = run(17);
+    assert_same_state(&a, &b);
+    assert_eq!(sa, sb);
+    assert_eq!(aa, ab);
+    let (c, _, ac) = run(18);
+    assert_ne!(state_bits(&a)[0].1, state_bits(&c)[0].1);
+    assert_ne!(aa, ac);
+}
+
+#[test]
+fn fused_and_generic_kernels_agree() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let batches: Vec<Batch> = (0..5).map(|_| random_batch(&mut rng, 40)).collect();
+    for act in [Activation::Relu, Activation::Tanh] {
+        let mut ls: Vec<Learner> = [false, true]
+            .iter()
+            .map(|&g| Learner::new(O, A, &SacConfig { generic_kernels: g, activation: act, ..small_cfg() }, &Device::Cpu, 8).unwrap())
+            .collect();
+        assert_eq!(ls[0].kernels(), Kernels::CpuFused);
+        assert_eq!(ls[1].kernels(), Kernels::Generic);
+        for b in &batches {
+            let s0 = ls[0].update(b).unwrap();
+            let s1 = ls[1].update(b).unwrap();
+            assert!((s0.critic_loss - s1.critic_loss).abs() < 1e-4 * (1.0 + s1.critic_loss.abs()), "{s0:?} {s1:?}");
+            assert!((s0.actor_loss - s1.actor_loss).abs() < 1e-4 * (1.0 + s1.actor_loss.abs()), "{s0:?} {s1:?}");
+        }
+        for ((n, a), (_, b)) in ls[0].state_tensors().iter().zip(ls[1].state_tensors()) {
+            let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let scale = b.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-3 * scale, "{act:?} {n}: {x} vs {y}");
+            }
+        }
+    }
+}
+
+#[test]
+fn a_nan_in_the_batch_is_an_error_and_changes_nothing() {
+    let cfg = small_cfg();
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let mut twin = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let good = random_batch(&mut rng, 16);
+    l.update(&good).unwrap();
+    twin.update(&good).unwrap();
+    let poison = |f: &dyn Fn(&mut Batch)| {
+        let mut b = random_batch(&mut ChaCha8Rng::seed_from_u64(7), 16);
+        f(&mut b);
+        b
+    };
+    let nan_at = |t: &Tensor, i: usize, v: f32| {
+        let mut x = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        x[i] = v;
+        Tensor::from_vec(x, t.shape(), t.device()).unwrap()
+    };
+    let bad = [
+        poison(&|b| b.reward = nan_at(&b.reward, 3, f32::NAN)),
+        poison(&|b| b.obs = nan_at(&b.obs, 5, f32::INFINITY)),
+        poison(&|b| b.next_obs = nan_at(&b.next_obs, 0, f32::NAN)),
+        poison(&|b| b.action = nan_at(&b.action, 1, f32::NEG_INFINITY)),
+        poison(&|b| b.terminated = nan_at(&b.terminated, 2, f32::NAN)),
+    ];
+    for b in &bad {
+        let e = l.update(b).unwrap_err();
+        assert!(format!("{e:#}").contains("non-finite"), "{e:#}");
+        assert_same_state(&l, &twin);
+    }
+    // The failed updates consumed no randomness: both continue identically.
+    let next = random_batch(&mut rng, 16);
+    assert_eq!(l.update(&next).unwrap(), twin.update(&next).unwrap());
+    assert_same_state(&l, &twin);
+}
+
+#[test]
+fn a_non_finite_loss_is_an_error_and_changes_nothing() {
+    let cfg = small_cfg();
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let twin = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let mut b = random_batch(&mut ChaCha8Rng::seed_from_u64(8), 16);
+    // Finite rewards whose squared Bellman error overflows f32.
+    b.reward = Tensor::from_vec(vec![3e38f32; 16], 16, &Device::Cpu).unwrap();
+    let e = l.update(&b).unwrap_err();
+    assert!(format!("{e:#}").contains("critic loss is inf"), "{e:#}");
+    assert_same_state(&l, &twin);
+    // Wrong shapes are errors too.
+    let mut b = random_batch(&mut ChaCha8Rng::seed_from_u64(8), 16);
+    b.obs = Tensor::zeros((16, O + 1), candle_core::DType::F32, &Device::Cpu).unwrap();
+    assert!(l.update(&b).is_err());
+    assert_same_state(&l, &twin);
+}
+
+#[test]
+fn save_load_round_trip_is_bit_exact_and_resume_matches_an_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small_cfg();
+    let dev = Device::Cpu;
+    let fill = |rb: &mut ReplayBuffer, rng: &mut ChaCha8Rng| {
+        let b = random_batch(rng, 200);
+        let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        rb.push_batch(&v(&b.obs), &v(&b.action), &v(&b.reward), &v(&b.next_obs), &v(&b.terminated)).unwrap();
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(10);
+    let mut rb = ReplayBuffer::new(300, O, A, &dev, 11).unwrap();
+    fill(&mut rb, &mut rng);
+    let mut a = Learner::new(O, A, &cfg, &dev, 12).unwrap();
+    let obs = random_batch(&mut rng, 3).obs;
+    for _ in 0..3 {
+        a.update(&rb.sample(32).unwrap()).unwrap();
+        a.act(&obs, false).unwrap();
+    }
+    let (lp, rp) = (dir.path().join("learner.safetensors"), dir.path().join("replay.safetensors"));
+    a.save(&lp).unwrap();
+    rb.save(&rp).unwrap();
+    let mut b = Learner::load(&lp, &cfg, &dev).unwrap();
+    let mut rb2 = ReplayBuffer::load(&rp, &dev).unwrap();
+    assert_same_state(&a, &b);
+    // Continue both, inserting the same new data into both buffers.
+    let mut rng2 = rng.clone();
+    for i in 0..4 {
+        if i == 2 {
+            fill(&mut rb, &mut rng);
+            fill(&mut rb2, &mut rng2);
+        }
+        let sa = a.update(&rb.sample(32).unwrap()).unwrap();
+        let sb = b.update(&rb2.sample(32).unwrap()).unwrap();
+        assert_eq!(sa, sb);
+        let xa = a.act(&obs, false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let xb = b.act(&obs, false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(xa, xb);
+    }
+    assert_same_state(&a, &b);
+    // Saving again gives the same bytes from both.
+    let (p1, p2) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
+    a.save(&p1).unwrap();
+    b.save(&p2).unwrap();
+    let (f1, f2) = (std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());
+    let t1 = safetensors::SafeTensors::deserialize(&f1).unwrap();
+    let t2 = safetensors::SafeTensors::deserialize(&f2).unwrap();
+    let mut names = t1.names();
+    names.sort();
+    assert_eq!(names.len(), t2.names().len());
+    for n in names {
+        assert_eq!(t1.tensor(n).unwrap().data(), t2.tensor(n).unwrap().data(), "{n}");
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) {
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn malformed_or_mismatched_checkpoints_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let dev = Device::Cpu;
+    let cfg = small_cfg();
+    let l = Learner::new(O, A, &cfg, &dev, 1).unwrap();
+    let good = dir.path().join("good.safetensors");
+    l.save(&good).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    let err = |p: &Path, c: &SacConfig| -> String {
+        match Learner::load(p, c, &dev) {
+            Ok(_) => panic!("{} loaded", p.display()),
+            Err(e) => format!("{e:#}"),
+        }
+    };
+    // Missing file, garbage, truncations at many points.
+    assert!(err(&dir.path().join("nope.safetensors"), &cfg).contains("nope.safetensors"));
+    let p = dir.path().join("bad.safetensors");
+    write_file(&p, b"not a safetensors file at all");
+    err(&p, &cfg);
+    for cut in [0, 7, 8, 20, bytes.len() / 2, bytes.len() - 1] {
+        write_file(&p, &bytes[..cut]);
+        err(&p, &cfg);
+    }
+    // A header claiming a huge length.
+    let mut huge = bytes.clone();
+    huge[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+    write_file(&p, &huge);
+    err(&p, &cfg);
+    // Architecture mismatches.
+    let e = err(&good, &SacConfig { actor_hidden: vec![16, 8], ..cfg.clone() });
+    assert!(e.contains("hidden"), "{e}");
+    let e = err(&good, &SacConfig { activation: Activation::Tanh, ..cfg.clone() });
+    assert!(e.contains("activation"), "{e}");
+    // An exported actor is not a learner checkpoint.
+    let ex = dir.path().join("actor.safetensors");
+    l.export_actor(&ex, HashMap::new()).unwrap();
+    assert!(err(&ex, &cfg).contains("not a learner checkpoint"));
+    // A tensor with the wrong shape or dtype, or missing, under a valid header.
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone();
+    let rewrite = |edit: &dyn Fn(&str, &[usize]) -> Option<(safetensors::Dtype, Vec<usize>)>| -> Vec<u8> {
+        let mut owned = vec![];
+        for (n, v) in st.tensors() {
+            match edit(&n, v.shape()) {
+                None => owned.push((n, v.dtype(), v.shape().to_vec(), v.data().to_vec())),
+                Some((dt, shape)) => {
+                    let nb = shape.iter().product::<usize>() * dt.size();
+                    owned.push((n, dt, shape, vec![0u8; nb]));
+                }
+            }
+        }
+        let views: Vec<(String, safetensors::tensor::TensorView)> = owned
+            .iter()
+            .map(|(n, dt, s, d)| (n.clone(), safetensors::tensor::TensorView::new(*dt, s.clone(), d).unwrap()))
+            .collect();
+        safetensors::serialize(views, meta.clone()).unwrap()
+    };
+    let cases: [(&str, Box<dyn Fn(&str, &[usize]) -> Option<(safetensors::Dtype, Vec<usize>)>>); 3] = [
+        ("shape", Box::new(|n, s| (n == "critic.fc1.weight").then(|| (safetensors::Dtype::F32, vec![s[0], s[1], s[2] + 1])))),
+        ("dtype", Box::new(|n, s| (n == "adam.actor.v.actor.fc0.bias").then(|| (safetensors::Dtype::F64, s.to_vec())))),
+        ("rng", Box::new(|n, _| (n == "rng.update.seed").then(|| (safetensors::Dtype::U8, vec![31])))),
+    ];
+    for (what, edit) in cases {
+        write_file(&p, &rewrite(&*edit));
+        let e = err(&p, &cfg);
+        assert!(e.contains("expected"), "{what}: {e}");
+    }
+    // A missing tensor.
+    let owned: Vec<_> = st.tensors().into_iter().filter(|(n, _)| n != "log_alpha").collect();
+    write_file(&p, &safetensors::serialize(owned, meta.clone()).unwrap());
+    assert!(err(&p, &cfg).contains("log_alpha missing"));
+}
+
+#[test]
+fn exported_actor_loads_and_acts_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let dev = Device::Cpu;
+    let mut l = Learner::new(O, A, &small_cfg(), &dev, 2).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..3 {
+        l.update(&random_batch(&mut rng, 16)).unwrap();
+    }
+    let p = dir.path().join("policy.safetensors");
+    let mut meta = HashMap::new();
+    meta.insert("note".to_string(), "hello".to_string());
+    l.export_actor(&p, meta.clone()).unwrap();
+    let (actor, got_meta) = Actor::load_exported(&p, &dev).unwrap();
+    assert_eq!(got_meta.get("note").map(String::as_str), Some("hello"));
+    let obs = random_batch(&mut rng, 7).obs;
+    let a = l.actor().deterministic(&obs).unwrap().to_vec2::<f32>().unwrap();
+    let b = actor.deterministic(&obs).unwrap().to_vec2::<f32>().unwrap();
+    assert_eq!(a, b);
+    assert_eq!(l.act(&obs, true).unwrap().to_vec2::<f32>().unwrap(), a);
+    // The documented names and [out, in] layouts.
+    let bytes = std::fs::read(&p).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let shape = |n: &str| st.tensor(n).unwrap().shape().to_vec();
+    assert_eq!(shape("actor.fc0.weight"), vec![16, O]);
+    assert_eq!(shape("actor.fc0.bias"), vec![16]);
+    assert_eq!(shape("actor.fc1.weight"), vec![16, 16]);
+    assert_eq!(shape("actor.mean.weight"), vec![A, 16]);
+    assert_eq!(shape("actor.mean.bias"), vec![A]);
+    assert_eq!(shape("actor.log_std.weight"), vec![A, 16]);
+    assert_eq!(shape("actor.log_std.bias"), vec![A]);
+    assert_eq!(st.names().len(), 8);
+    // Reserved metadata keys are refused; a learner checkpoint is not an actor file.
+    let mut bad = HashMap::new();
+    bad.insert("cspr.format".to_string(), "x".to_string());
+    assert!(l.export_actor(&p, bad).is_err());
+    let ck = dir.path().join("learner.safetensors");
+    l.save(&ck).unwrap();
+    assert!(Actor::load_exported(&ck, &dev).is_err());
+    write_file(&ck, b"garbage");
+    assert!(Actor::load_exported(&ck, &dev).is_err());
+}
+
+#[test]
+fn act_gives_bounded_seeded_actions() {
+    let dev = Device::Cpu;
+    let mut l = Learner::new(O, A, &small_cfg(), &dev, 2).unwrap();
+    let obs = random_batch(&mut ChaCha8Rng::seed_from_u64(1), 50).obs;
+    let a1 = l.act(&obs, false).unwrap();
+    let a2 = l.act(&obs, false).unwrap();
+    assert_eq!(a1.dims(), &[50, A]);
+    let (v1, v2) = (a1.flatten_all().unwrap().to_vec1::<f32>().unwrap(), a2.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    assert!(v1.iter().all(|x| (-1.0..=1.0).contains(x)));
+    assert_ne!(v1, v2, "fresh noise on every call");
+    let d1 = l.act(&obs, true).unwrap().to_vec2::<f32>().unwrap();
+    assert_eq!(d1, l.act(&obs, true).unwrap().to_vec2::<f32>().unwrap());
+    assert!(l.act(&Tensor::zeros((3, O + 1), candle_core::DType::F32, &dev).unwrap(), true).is_err());
+    assert_eq!(l.updates(), 0);
+}

@@ -246,8 +246,10 @@ impl ReplayBuffer {
                 .with_context(|| format!("{p}: metadata {k}"))
         };
         let (capacity, obs_dim, act_dim) = (get("capacity")?, get("obs_dim")?, get("act_dim")?);
-        let mut rb = Self::new(capacity, obs_dim, act_dim, device, 0)?;
-        let widths = rb.widths();
+        ensure!(capacity > 0 && obs_dim > 0 && act_dim > 0, "{p}: capacity {capacity}, obs_dim {obs_dim}, act_dim {act_dim}");
+        let widths = [obs_dim, act_dim, 1, obs_dim, 1];
+        // Read the columns first: their sizes are checked against the file's data, so a
+        // corrupt capacity cannot make us allocate.
         let mut cols = Vec::with_capacity(5);
         for (name, w) in NAMES.iter().zip(widths) {
             cols.push(f.f32_vec(name, &[capacity, w])?);
@@ -256,19 +258,17 @@ impl ReplayBuffer {
         let (pos, len) = (pl[0] as usize, pl[1] as usize);
         ensure!(pos < capacity && len <= capacity, "{p}: position {pos} / length {len} outside capacity {capacity}");
         ensure!(len == capacity || pos == len, "{p}: position {pos} inconsistent with length {len}");
-        rb.ring = match rb.ring {
-            Ring::Host { .. } => Ring::Host { cols: cols.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? },
-            Ring::Device { .. } => {
-                let mut t = Vec::with_capacity(5);
-                for (c, (v, w)) in cols.into_iter().zip(widths).enumerate() {
-                    t.push(Tensor::from_vec(v, col_shape(c, capacity, w), device)?);
-                }
-                Ring::Device { cols: t.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? }
+        let cols: [Vec<f32>; 5] = cols.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))?;
+        let ring = if device.is_cpu() {
+            Ring::Host { cols }
+        } else {
+            let mut t = Vec::with_capacity(5);
+            for (c, (v, w)) in cols.into_iter().zip(widths).enumerate() {
+                t.push(Tensor::from_vec(v, col_shape(c, capacity, w), device)?);
             }
+            Ring::Device { cols: t.try_into().map_err(|_| anyhow::anyhow!("internal: five columns"))? }
         };
-        rb.pos = pos;
-        rb.len = len;
-        rb.rng = get_rng(&f, "rng").with_context(|| format!("{p}: rng"))?;
-        Ok(rb)
+        let rng = get_rng(&f, "rng").with_context(|| format!("{p}: rng"))?;
+        Ok(Self { capacity, obs_dim, act_dim, device: device.clone(), ring, pos, len, rng })
     }
 }

@@ -392,6 +392,20 @@ fn malformed_or_mismatched_checkpoints_are_errors() {
     let owned: Vec<_> = st.tensors().into_iter().filter(|(n, _)| n != "log_alpha").collect();
     write_file(&p, &safetensors::serialize(owned, meta.clone()).unwrap());
     assert!(err(&p, &cfg).contains("log_alpha missing"));
+    // Random corruption anywhere (mostly the header): an error or a load, never a panic.
+    let header = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    for i in 0..300 {
+        let mut b = bytes.clone();
+        for _ in 0..1 + i % 3 {
+            let at = if i % 4 == 0 { rng.random_range(0..b.len()) } else { rng.random_range(0..header) };
+            b[at] ^= 1 << rng.random_range(0..8);
+        }
+        write_file(&p, &b);
+        let _ = Learner::load(&p, &cfg, &dev);
+        let _ = ReplayBuffer::load(&p, &dev);
+        let _ = Actor::load_exported(&p, &dev);
+    }
 }
 
 #[test]
@@ -451,5 +465,7 @@ fn act_gives_bounded_seeded_actions() {
     let d1 = l.act(&obs, true).unwrap().to_vec2::<f32>().unwrap();
     assert_eq!(d1, l.act(&obs, true).unwrap().to_vec2::<f32>().unwrap());
     assert!(l.act(&Tensor::zeros((3, O + 1), candle_core::DType::F32, &dev).unwrap(), true).is_err());
+    let none = l.act(&Tensor::zeros((0, O), candle_core::DType::F32, &dev).unwrap(), false).unwrap();
+    assert_eq!(none.dims(), &[0, A]);
     assert_eq!(l.updates(), 0);
 }

@@ -207,6 +207,9 @@ impl Learner {
     pub fn act(&mut self, obs: &Tensor, deterministic: bool) -> anyhow::Result<Tensor> {
         let (n, d) = obs.dims2().context("act: obs must be [N, obs_dim]")?;
         ensure!(d == self.obs_dim, "act: obs has {d} columns, expected {}", self.obs_dim);
+        if n == 0 {
+            return Ok(Tensor::zeros((0, self.act_dim), DType::F32, &self.device)?);
+        }
         let obs = obs.to_dtype(DType::F32)?;
         let dist = self.actor.distribution(&obs)?;
         if deterministic {

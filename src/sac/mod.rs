@@ -163,10 +163,6 @@ pub(crate) mod tensorfile {
             self.tensors.contains_key(name)
         }
 
-        pub(crate) fn names(&self) -> impl Iterator<Item = &str> {
-            self.tensors.keys().map(|s| s.as_str())
-        }
-
         fn entry(&self, name: &str, dtype: Dtype) -> anyhow::Result<&(Dtype, Vec<usize>, Vec<u8>)> {
             let e = self
                 .tensors
@@ -208,10 +204,6 @@ pub(crate) mod tensorfile {
             let (_, s, bytes) = self.entry(name, Dtype::U8)?;
             ensure!(s == &[len], "{}: tensor {name} has shape {s:?}, expected [{len}]", self.path.display());
             Ok(bytes.clone())
-        }
-
-        pub(crate) fn path(&self) -> &Path {
-            &self.path
         }
     }
 

@@ -136,6 +136,7 @@ impl Mlp {
         for (l, d) in layers.iter().enumerate() {
             let (e, fan_in, fan_out) = d.weight.dims3().with_context(|| format!("layer {l} weight"))?;
             ensure!(e == members, "layer {l}: {e} members, layer 0 has {members}");
+            ensure!(e > 0 && fan_in > 0 && fan_out > 0, "layer {l}: empty weight {:?}", d.weight.dims());
             ensure!(
                 d.bias.dims() == [members, 1, fan_out],
                 "layer {l}: bias shape {:?}, expected [{members}, 1, {fan_out}]",
@@ -592,6 +593,7 @@ impl Actor {
         let wm_shape = f.shape("actor.mean.weight")?;
         ensure!(wm_shape.len() == 2, "{}: actor.mean.weight has shape {wm_shape:?}", ctx());
         let (a, h) = (wm_shape[0], wm_shape[1]);
+        ensure!(a > 0 && h > 0, "{}: actor.mean.weight has shape {wm_shape:?}", ctx());
         if let Some(p) = fan_in {
             ensure!(h == p, "{}: actor.mean.weight takes {h} inputs, last hidden layer gives {p}", ctx());
         }
@@ -902,6 +904,9 @@ pub(crate) mod cpu {
     simd_kernel! {
         /// `z[m, r, :] <- act(z[m, r, :] + bias[m, :])`, rows of `n`, `rows` rows per member.
         fn bias_act_slice(z: &mut [f32], bias: &[f32], rows: usize, n: usize, act: Option<Activation>) {
+            if rows * n == 0 {
+                return;
+            }
             for (zm, bm) in z.chunks_exact_mut(rows * n).zip(bias.chunks_exact(n)) {
                 for row in zm.chunks_exact_mut(n) {
                     match act {
@@ -917,6 +922,9 @@ pub(crate) mod cpu {
     simd_kernel! {
         /// `d <- d * act'(h)`; with a non-empty `sums` (`members * n`) also its column sums.
         fn act_backward_slice(d: &mut [f32], h: &[f32], sums: &mut [f32], rows: usize, n: usize, act: Activation) {
+            if rows * n == 0 {
+                return;
+            }
             for (m, (dm, hm)) in d.chunks_exact_mut(rows * n).zip(h.chunks_exact(rows * n)).enumerate() {
                 if sums.is_empty() {
                     dm.iter_mut().zip(hm).for_each(|(g, &y)| *g = act_grad(act, *g, y));
@@ -936,6 +944,9 @@ pub(crate) mod cpu {
     simd_kernel! {
         /// Column sums: `out[m, :] = sum_r t[m, r, :]`.
         pub(crate) fn col_sum_slice(t: &[f32], out: &mut [f32], rows: usize, n: usize) {
+            if rows * n == 0 {
+                return;
+            }
             for (tm, acc) in t.chunks_exact(rows * n).zip(out.chunks_exact_mut(n)) {
                 for row in tm.chunks_exact(n) {
                     acc.iter_mut().zip(row).for_each(|(a, &x)| *a += x);
@@ -967,6 +978,9 @@ pub(crate) mod cpu {
             dz: &mut Vec<f32>,
             sums: Option<(&mut [f32], &mut [f32], &mut [f32])>,
         ) {
+            if rows * h == 0 {
+                return;
+            }
             match sums {
                 None => {
                     for (m, xm) in x.chunks_exact(rows * h).enumerate() {
@@ -1024,6 +1038,9 @@ pub(crate) mod cpu {
     simd_kernel! {
         /// `d[i, :] <- d[i, :] * act'(x[m, rows_of_m[i], :])` for `d: [n_m, H]`.
         fn act_backward_gathered_slice(d: &mut [f32], x: &[f32], m: usize, idx: &[u32], rows: usize, h: usize, act: Activation) {
+            if rows * h == 0 {
+                return;
+            }
             for (drow, &b) in d.chunks_exact_mut(h).zip(idx) {
                 let start = (m * rows + b as usize) * h;
                 let xr = &x[start..start + h];

@@ -329,11 +329,18 @@ fn assert_close(got: &[f64], want: &[f64], what: &str) {
     }
 }
 
-/// A small random problem: obs 3, act 2, hidden [5, 4], batch 6.
+/// A small random problem: obs 3, act 2, batch 6, hidden [5, 4] or, with `wide`, batch 19 and
+/// hidden [70, 5] (the CPU kernels work in blocks of 64 columns plus a remainder).
 fn small_problem(act: Activation, seed: u64) -> (RefNet, [RefNet; 2], Tiny) {
-    let (o, a, b) = (3, 2, 6);
-    let actor = random_net(&[o, 5, 4, 2 * a], act, seed);
-    let q = [random_net(&[o + a, 5, 4, 1], act, seed + 1), random_net(&[o + a, 5, 4, 1], act, seed + 2)];
+    problem(act, seed, false)
+}
+
+fn problem(act: Activation, seed: u64, wide: bool) -> (RefNet, [RefNet; 2], Tiny) {
+    // Wide also takes 19 rows: the weight-gradient kernel goes 8 rows at a time.
+    let (o, a, b) = (3, 2, if wide { 19 } else { 6 });
+    let (h1, h2) = if wide { (70, 5) } else { (5, 4) };
+    let actor = random_net(&[o, h1, h2, 2 * a], act, seed);
+    let q = [random_net(&[o + a, h1, h2, 1], act, seed + 1), random_net(&[o + a, h1, h2, 1], act, seed + 2)];
     let mut r = random_net(&[1, b * 4], act, seed + 3).layers[0].1.clone();
     let mut take = |n: usize| r.drain(..n).collect::<Vec<f64>>();
     let mut d = Tiny {
@@ -355,9 +362,9 @@ fn small_problem(act: Activation, seed: u64) -> (RefNet, [RefNet; 2], Tiny) {
 
 #[test]
 fn actor_loss_gradients_match_finite_differences() {
-    for act in [Activation::Tanh, Activation::Relu] {
+    for (act, wide) in [(Activation::Tanh, false), (Activation::Relu, false), (Activation::Relu, true), (Activation::Tanh, true)] {
         for k in KERNELS {
-            let (actor_ref, q_ref, d) = small_problem(act, 11);
+            let (actor_ref, q_ref, d) = problem(act, 11, wide);
             // Tight log-std bounds so that some entries are clamped (zero gradient there).
             let (lo, hi) = (-0.2, 0.15);
             let (amlp, actor_r) = build(&[actor_ref], k);
@@ -383,16 +390,16 @@ fn actor_loss_gradients_match_finite_differences() {
             };
             let want = fd(&actor_r[0].flat(), 1e-6, loss);
             assert!((loss(&actor_r[0].flat()) - got.loss as f64).abs() < 1e-5);
-            assert_close(&grads_flat(&got.grads, 1)[0], &want, &format!("actor gradient {act:?} {k:?}"));
+            assert_close(&grads_flat(&got.grads, 1)[0], &want, &format!("actor gradient {act:?} {k:?} wide {wide}"));
         }
     }
 }
 
 #[test]
 fn critic_loss_gradients_match_finite_differences() {
-    for act in [Activation::Tanh, Activation::Relu] {
+    for (act, wide) in [(Activation::Tanh, false), (Activation::Relu, false), (Activation::Relu, true), (Activation::Tanh, true)] {
         for k in KERNELS {
-            let (_, q_ref, d) = small_problem(act, 23);
+            let (_, q_ref, d) = problem(act, 23, wide);
             let (cmlp, critic_r) = build(&q_ref, k);
             let critic = Critic::from_mlp(cmlp, d.obs_dim, d.act_dim).unwrap();
             let y: Vec<f64> = d.reward.iter().map(|r| 2.0 * r + 0.3).collect();
@@ -411,7 +418,7 @@ fn critic_loss_gradients_match_finite_differences() {
                     j
                 };
                 let want = fd(&critic_r[m].flat(), 1e-6, loss);
-                assert_close(&got_flat[m], &want, &format!("critic {m} gradient {act:?} {k:?}"));
+                assert_close(&got_flat[m], &want, &format!("critic {m} gradient {act:?} {k:?} wide {wide}"));
             }
         }
     }
@@ -421,8 +428,8 @@ fn critic_loss_gradients_match_finite_differences() {
 fn selected_and_dense_action_gradients_agree() {
     // The CPU path runs each row back through the twin it took the minimum from; the generic
     // path runs both with a zero gradient on the other. Same numbers.
-    for act in [Activation::Relu, Activation::Tanh] {
-        let (actor_ref, q_ref, d) = small_problem(act, 5);
+    for (act, wide) in [(Activation::Relu, false), (Activation::Tanh, false), (Activation::Relu, true)] {
+        let (actor_ref, q_ref, d) = problem(act, 5, wide);
         let eps = tensor(&d.eps, &[d.rows(), d.act_dim]);
         let mut out = vec![];
         for k in KERNELS {

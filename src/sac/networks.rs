@@ -29,6 +29,9 @@ use super::config::{Activation, SacConfig};
 use super::distribution::SquashedGaussian;
 use super::tensorfile::{TensorFile, TensorFileWriter};
 
+/// Layer 0 with at most this many inputs runs as a fused CPU loop ([`Kernels::CpuFused`]).
+pub const SMALL_FAN_IN: usize = 32;
+
 /// How the element-wise parts of the networks, the optimizer and the target update are computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernels {
@@ -203,28 +206,58 @@ impl Mlp {
 
     /// Output `[members, B, out]` for input `[B, in]` or `[members, B, in]`.
     pub fn forward(&self, x: &Tensor) -> anyhow::Result<Tensor> {
-        let mut h = self.lift(x)?;
-        let last = self.layers.len() - 1;
-        for (l, d) in self.layers.iter().enumerate() {
-            let z = h.matmul(&d.weight)?;
-            let act = (l < last).then_some(self.activation);
-            h = bias_act(z, &d.bias, act, self.kernels)?;
-        }
-        Ok(h)
+        Ok(self.run(x, false)?.0)
     }
 
     /// Like [`Mlp::forward`], keeping what [`Mlp::backward`] needs.
     pub fn forward_taped(&self, x: &Tensor) -> anyhow::Result<(Tensor, MlpTape)> {
+        let (y, inputs) = self.run(x, true)?;
+        Ok((y, MlpTape { inputs }))
+    }
+
+    fn run(&self, x: &Tensor, taped: bool) -> anyhow::Result<(Tensor, Vec<Tensor>)> {
         let mut h = self.lift(x)?;
-        let mut inputs = Vec::with_capacity(self.layers.len());
+        let mut inputs = Vec::with_capacity(if taped { self.layers.len() } else { 0 });
         let last = self.layers.len() - 1;
         for (l, d) in self.layers.iter().enumerate() {
-            let z = h.matmul(&d.weight)?;
-            inputs.push(h);
             let act = (l < last).then_some(self.activation);
-            h = bias_act(z, &d.bias, act, self.kernels)?;
+            let next = if l == 0 && self.small_fan_in() {
+                // A narrow input (observation, action): one fused pass, no matmul.
+                self.small_k_forward(&h, act)?
+            } else {
+                bias_act(h.matmul(&d.weight)?, &d.bias, act, self.kernels)?
+            };
+            if taped {
+                inputs.push(h);
+            }
+            h = next;
         }
-        Ok((h, MlpTape { inputs }))
+        Ok((h, inputs))
+    }
+
+    /// Whether layer 0 runs as a fused CPU loop rather than a matmul (narrow inputs, where
+    /// gemm is inefficient and its output would be zeroed, written and rewritten).
+    fn small_fan_in(&self) -> bool {
+        self.kernels == Kernels::CpuFused && self.layers.len() >= 2 && self.layers[0].weight.dims()[1] <= SMALL_FAN_IN
+    }
+
+    /// CPU: `act(x[m] W0[m] + b0[m])` for every member, `x: [E, B, k]` (possibly broadcast).
+    fn small_k_forward(&self, x: &Tensor, act: Option<Activation>) -> anyhow::Result<Tensor> {
+        let (e, b, k) = x.dims3()?;
+        let n = self.layers[0].weight.dims()[2];
+        let (w, bias) = (contiguous(&self.layers[0].weight)?, contiguous(&self.layers[0].bias)?);
+        let mut out = Vec::with_capacity(e * b * n);
+        let (sw, lw) = w.storage_and_layout();
+        let (sb, lb) = bias.storage_and_layout();
+        let ws = cpu::storage_slice(&sw, lw, "layer 0 weight")?;
+        let bs = cpu::storage_slice(&sb, lb, "layer 0 bias")?;
+        for m in 0..e {
+            let xm = contiguous(&x.get(m)?)?;
+            let (sx, lx) = xm.storage_and_layout();
+            let xs = cpu::storage_slice(&sx, lx, "layer 0 input")?;
+            cpu::small_k_forward(xs, &ws[m * k * n..(m + 1) * k * n], &bs[m * n..(m + 1) * n], b, k, n, act, &mut out);
+        }
+        Ok(Tensor::from_vec(out, (e, b, n), x.device())?)
     }
 
     /// Backward pass from `d_out = dL/d(output)`, `[members, B, out]`.
@@ -278,6 +311,14 @@ impl Mlp {
             }
             // dh = dz W^T, then through the activation that produced h = inputs[l].
             let dh = dz.matmul(&w.transpose(1, 2)?)?;
+            if l == 1 && weight_grads && input_cols.is_none() && self.small_fan_in() {
+                // Through the first activation straight into layer 0's weight and bias
+                // gradients, in one pass (dz of layer 0 is never stored).
+                let [w0, b0] = self.small_k_wgrad(&dh, x, &tape.inputs[0])?;
+                gw[0] = Some(w0);
+                gb[0] = Some(b0);
+                break;
+            }
             let (dz_prev, db) = act_backward(dh, x, self.activation, weight_grads, self.kernels)?;
             gb[l - 1] = db;
             dz = dz_prev;
@@ -295,6 +336,41 @@ impl Mlp {
             None
         };
         Ok((grads, d_input))
+    }
+
+    /// CPU: layer 0's weight and bias gradients from `dh = dL/d(h1)`, `h1 = act(z0)` and the
+    /// input `x0: [E, B, k]`: `dz0 = dh act'(h1)`, `dW0 = x0^T dz0`, `db0 = sum_b dz0`.
+    fn small_k_wgrad(&self, dh: &Tensor, h1: &Tensor, x0: &Tensor) -> anyhow::Result<[Tensor; 2]> {
+        let (e, b, n) = dh.dims3()?;
+        let k = x0.dims()[2];
+        let (dh, h1) = (contiguous(dh)?, contiguous(h1)?);
+        let mut dw = vec![0.0f32; e * k * n];
+        let mut db = vec![0.0f32; e * n];
+        {
+            let (sd, ld) = dh.storage_and_layout();
+            let (sh, lh) = h1.storage_and_layout();
+            let ds = cpu::storage_slice(&sd, ld, "layer 1 gradient")?;
+            let hs = cpu::storage_slice(&sh, lh, "layer 1 activation")?;
+            for m in 0..e {
+                let xm = contiguous(&x0.get(m)?)?;
+                let (sx, lx) = xm.storage_and_layout();
+                let xs = cpu::storage_slice(&sx, lx, "layer 0 input")?;
+                let r = m * b * n..(m + 1) * b * n;
+                cpu::small_k_wgrad(
+                    &ds[r.clone()],
+                    &hs[r],
+                    xs,
+                    b,
+                    k,
+                    n,
+                    self.activation,
+                    &mut dw[m * k * n..(m + 1) * k * n],
+                    &mut db[m * n..(m + 1) * n],
+                );
+            }
+        }
+        let dev = dh.device();
+        Ok([Tensor::from_vec(dw, (e, k, n), dev)?, Tensor::from_vec(db, (e, 1, n), dev)?])
     }
 
     /// CPU: backward through a one-output last layer and the activation below it. Returns the
@@ -812,8 +888,10 @@ pub(crate) mod cpu {
 
     use crate::sac::config::Activation;
 
-    /// Defines a kernel twice, for the baseline target and with AVX2 enabled, and picks at run
-    /// time. Rust never contracts `a * b + c` into an FMA, so both give identical bits.
+    /// Defines a kernel twice, for the baseline target and with AVX2 + FMA enabled, and picks at
+    /// run time. Rust never contracts `a * b + c` into an FMA, so kernels without `mul_add` give
+    /// identical bits either way; those with `mul_add` (the narrow-input layer) are exact FMAs on
+    /// both (a library call on CPUs without FMA).
     macro_rules! simd_kernel {
         ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
             $(#[$m])* $vis fn $name($($arg: $ty),*) $(-> $ret)? {
@@ -821,9 +899,9 @@ pub(crate) mod cpu {
                 fn inner($($arg: $ty),*) $(-> $ret)? $body
                 #[cfg(target_arch = "x86_64")]
                 {
-                    #[target_feature(enable = "avx2")]
+                    #[target_feature(enable = "avx2,fma")]
                     unsafe fn avx2($($arg: $ty),*) $(-> $ret)? { inner($($arg),*) }
-                    if std::arch::is_x86_feature_detected!("avx2") {
+                    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                         // SAFETY: the CPU has AVX2 (checked just above).
                         return unsafe { avx2($($arg),*) };
                     }
@@ -1031,6 +1109,104 @@ pub(crate) mod cpu {
                         dz.extend(xr.iter().zip(wm).map(|(&y, &wj)| act_grad(act, db * wj, y)));
                     }
                 }
+            }
+        }
+    }
+
+    /// Output columns per register block of the narrow-input kernels (8 AVX2 registers).
+    const BLK: usize = 64;
+
+    #[inline(always)]
+    fn act_opt(act: Option<Activation>, x: f32) -> f32 {
+        match act {
+            None => x,
+            Some(Activation::Relu) => relu(x),
+            Some(Activation::Tanh) => x.tanh(),
+        }
+    }
+
+    simd_kernel! {
+        /// One member of a narrow dense layer: appends `act(b + sum_kk x[r, kk] w[kk, :])` for
+        /// each row `r` of `x: [rows, k]`, `w: [k, n]`, `b: [n]`. Accumulates in registers,
+        /// 64 columns at a time, with fused multiply-adds.
+        pub(crate) fn small_k_forward(x: &[f32], w: &[f32], b: &[f32], rows: usize, k: usize, n: usize, act: Option<Activation>, out: &mut Vec<f32>) {
+            if rows * k * n == 0 {
+                return;
+            }
+            for xr in x.chunks_exact(k).take(rows) {
+                let mut j0 = 0;
+                while j0 + BLK <= n {
+                    let mut acc = [0f32; BLK];
+                    acc.copy_from_slice(&b[j0..j0 + BLK]);
+                    for (kk, &xv) in xr.iter().enumerate() {
+                        let wr = &w[kk * n + j0..kk * n + j0 + BLK];
+                        for t in 0..BLK {
+                            acc[t] = xv.mul_add(wr[t], acc[t]);
+                        }
+                    }
+                    out.extend(acc.iter().map(|&a| act_opt(act, a)));
+                    j0 += BLK;
+                }
+                for j in j0..n {
+                    let mut a = b[j];
+                    for (kk, &xv) in xr.iter().enumerate() {
+                        a = xv.mul_add(w[kk * n + j], a);
+                    }
+                    out.push(act_opt(act, a));
+                }
+            }
+        }
+    }
+
+    simd_kernel! {
+        /// One member: `g = dh act'(h)` per row (`dh, h: [rows, n]`), `db += sum_r g`,
+        /// `dw[kk, :] += sum_r x[r, kk] g[r, :]` (`x: [rows, k]`, `dw: [k, n]`). Eight rows at a
+        /// time, accumulating 64 columns of `dw` in registers.
+        pub(crate) fn small_k_wgrad(dh: &[f32], h: &[f32], x: &[f32], rows: usize, k: usize, n: usize, act: Activation, dw: &mut [f32], db: &mut [f32]) {
+            const R: usize = 8;
+            if rows * k * n == 0 {
+                return;
+            }
+            let mut g = vec![0f32; R * n];
+            let mut r0 = 0;
+            while r0 < rows {
+                let nr = R.min(rows - r0);
+                for i in 0..nr {
+                    let o = (r0 + i) * n;
+                    let gi = &mut g[i * n..(i + 1) * n];
+                    for (((gj, &d), &y), bj) in gi.iter_mut().zip(&dh[o..o + n]).zip(&h[o..o + n]).zip(db.iter_mut()) {
+                        *gj = act_grad(act, d, y);
+                        *bj += *gj;
+                    }
+                }
+                for kk in 0..k {
+                    let mut xs = [0f32; R];
+                    for i in 0..nr {
+                        xs[i] = x[(r0 + i) * k + kk];
+                    }
+                    let dwr = &mut dw[kk * n..(kk + 1) * n];
+                    let mut j0 = 0;
+                    while j0 + BLK <= n {
+                        let mut acc = [0f32; BLK];
+                        acc.copy_from_slice(&dwr[j0..j0 + BLK]);
+                        for i in 0..nr {
+                            let gr = &g[i * n + j0..i * n + j0 + BLK];
+                            for t in 0..BLK {
+                                acc[t] = xs[i].mul_add(gr[t], acc[t]);
+                            }
+                        }
+                        dwr[j0..j0 + BLK].copy_from_slice(&acc);
+                        j0 += BLK;
+                    }
+                    for j in j0..n {
+                        let mut a = dwr[j];
+                        for i in 0..nr {
+                            a = xs[i].mul_add(g[i * n + j], a);
+                        }
+                        dwr[j] = a;
+                    }
+                }
+                r0 += nr;
             }
         }
     }

@@ -191,6 +191,13 @@ pub enum Backend {
     Cpu,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    Constant,
+    Linear,
+}
+
 /// Where candle runs the learner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -227,6 +234,10 @@ pub struct TrainConfig {
     pub checkpoint_replay: bool,
     /// Stop after this many seconds of wall time (0: no limit); the run ends with a final eval.
     pub max_wall_s: f64,
+    /// Learning-rate schedule over `total_env_steps`: `constant` (the paper) or `linear` decay
+    /// from the configured rates to `lr_final_fraction` of them.
+    pub lr_schedule: LrSchedule,
+    pub lr_final_fraction: f64,
     /// Episode length of the training environments (0: `task.episode_steps`). Shorter training
     /// episodes see more start/target pairs; evaluation always runs `task.episode_steps`.
     pub episode_steps: u32,
@@ -249,6 +260,8 @@ impl Default for TrainConfig {
             checkpoint_interval: 20_000,
             checkpoint_replay: true,
             max_wall_s: 0.0,
+            lr_schedule: LrSchedule::Constant,
+            lr_final_fraction: 0.1,
             episode_steps: 0,
         }
     }
@@ -452,6 +465,9 @@ impl Config {
         }
         if tr.log_interval == 0 {
             return Err("`train.log_interval` must be at least 1".into());
+        }
+        if !(tr.lr_final_fraction >= 0.0 && tr.lr_final_fraction <= 1.0) {
+            return Err("`train.lr_final_fraction` must be in [0, 1]".into());
         }
         if !(tr.max_wall_s >= 0.0) {
             return Err("`train.max_wall_s` must be >= 0".into());

@@ -290,6 +290,7 @@ impl Trainer {
         self.st.iterations += 1;
         let t3 = Instant::now();
         if self.st.env_steps >= tc.learning_starts && self.replay.len() >= tc.batch_size {
+            self.learner.set_lr_scale(lr_scale(tc, self.st.env_steps));
             for _ in 0..tc.updates_per_iter {
                 let batch = self.replay.sample(tc.batch_size)?;
                 let stats = self.learner.update(&batch).with_context(|| {
@@ -442,6 +443,17 @@ impl Trainer {
             eval: report,
             times: self.st.times.clone(),
         })
+    }
+}
+
+/// The learning-rate factor at `env_steps` (a pure function of the counters).
+pub fn lr_scale(tc: &crate::config::TrainConfig, env_steps: u64) -> f64 {
+    match tc.lr_schedule {
+        crate::config::LrSchedule::Constant => 1.0,
+        crate::config::LrSchedule::Linear => {
+            let progress = (env_steps as f64 / tc.total_env_steps.max(1) as f64).clamp(0.0, 1.0);
+            1.0 - (1.0 - tc.lr_final_fraction) * progress
+        }
     }
 }
 

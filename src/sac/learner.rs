@@ -182,6 +182,14 @@ impl Learner {
         self.updates
     }
 
+    /// Scale every learning rate to `scale` times its configured value (a schedule the trainer
+    /// computes from its counters, so a resumed run follows the same one).
+    pub fn set_lr_scale(&mut self, scale: f64) {
+        self.opt_actor.cfg.lr = self.cfg.lr_actor * scale;
+        self.opt_critic.cfg.lr = self.cfg.lr_critic * scale;
+        self.opt_alpha.cfg.lr = self.cfg.lr_alpha * scale;
+    }
+
     pub fn log_alpha(&self) -> anyhow::Result<f32> {
         Ok(self.log_alpha.to_vec1::<f32>()?[0])
     }
@@ -276,7 +284,7 @@ impl Learner {
             self.log_alpha = p.remove(0);
         }
         self.rng_update = rng;
-        if self.updates % self.cfg.target_update_interval as u64 == 0 {
+        if self.updates.is_multiple_of(self.cfg.target_update_interval as u64) {
             self.critic_target.mlp.polyak_from(&self.critic.mlp, self.cfg.tau)?;
         }
         self.updates += 1;

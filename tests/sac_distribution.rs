@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! The tanh-Gaussian (paper's eq. 9) log-density against the change of variables in f64 and
 //! against a histogram of its own samples.
 use candle_core::{Device, Tensor};

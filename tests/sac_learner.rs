@@ -315,6 +315,9 @@ fn save_load_round_trip_is_bit_exact_and_resume_matches_an_uninterrupted_run() {
     }
 }
 
+/// Replaces a tensor (by name and shape) with zeros of another dtype or shape.
+type Edit = dyn Fn(&str, &[usize]) -> Option<(safetensors::Dtype, Vec<usize>)>;
+
 fn write_file(path: &Path, bytes: &[u8]) {
     std::fs::write(path, bytes).unwrap();
 }
@@ -361,13 +364,13 @@ fn malformed_or_mismatched_checkpoints_are_errors() {
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let meta = meta.metadata().clone();
-    let rewrite = |edit: &dyn Fn(&str, &[usize]) -> Option<(safetensors::Dtype, Vec<usize>)>| -> Vec<u8> {
+    let rewrite = |edit: &Edit| -> Vec<u8> {
         let mut owned = vec![];
         for (n, v) in st.tensors() {
             match edit(&n, v.shape()) {
                 None => owned.push((n, v.dtype(), v.shape().to_vec(), v.data().to_vec())),
                 Some((dt, shape)) => {
-                    let nb = shape.iter().product::<usize>() * dt.size();
+                    let nb = shape.iter().product::<usize>() * dt.bitsize() / 8;
                     owned.push((n, dt, shape, vec![0u8; nb]));
                 }
             }
@@ -378,7 +381,7 @@ fn malformed_or_mismatched_checkpoints_are_errors() {
             .collect();
         safetensors::serialize(views, meta.clone()).unwrap()
     };
-    let cases: [(&str, Box<dyn Fn(&str, &[usize]) -> Option<(safetensors::Dtype, Vec<usize>)>>); 3] = [
+    let cases: [(&str, Box<Edit>); 3] = [
         ("shape", Box::new(|n, s| (n == "critic.fc1.weight").then(|| (safetensors::Dtype::F32, vec![s[0], s[1], s[2] + 1])))),
         ("dtype", Box::new(|n, s| (n == "adam.actor.v.actor.fc0.bias").then(|| (safetensors::Dtype::F64, s.to_vec())))),
         ("rng", Box::new(|n, _| (n == "rng.update.seed").then(|| (safetensors::Dtype::U8, vec![31])))),

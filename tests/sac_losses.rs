@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! The losses against independent f64 arithmetic on tiny networks with fixed weights, and their
 //! gradients against finite differences of that arithmetic; for both kernel paths (fused CPU,
 //! generic candle ops) and both activations.
@@ -331,10 +332,6 @@ fn assert_close(got: &[f64], want: &[f64], what: &str) {
 
 /// A small random problem: obs 3, act 2, batch 6, hidden [5, 4] or, with `wide`, batch 19 and
 /// hidden [70, 5] (the CPU kernels work in blocks of 64 columns plus a remainder).
-fn small_problem(act: Activation, seed: u64) -> (RefNet, [RefNet; 2], Tiny) {
-    problem(act, seed, false)
-}
-
 fn problem(act: Activation, seed: u64, wide: bool) -> (RefNet, [RefNet; 2], Tiny) {
     // Wide also takes 19 rows: the weight-gradient kernel goes 8 rows at a time.
     let (o, a, b) = (3, 2, if wide { 19 } else { 6 });
@@ -433,7 +430,7 @@ fn selected_and_dense_action_gradients_agree() {
         let eps = tensor(&d.eps, &[d.rows(), d.act_dim]);
         let mut out = vec![];
         for k in KERNELS {
-            let (amlp, _) = build(&[actor_ref.clone()], k);
+            let (amlp, _) = build(std::slice::from_ref(&actor_ref), k);
             let (cmlp, _) = build(&q_ref, k);
             let actor = Actor::from_mlp(amlp, d.act_dim, -5.0, 2.0).unwrap();
             let critic = Critic::from_mlp(cmlp, d.obs_dim, d.act_dim).unwrap();

@@ -37,6 +37,16 @@ fn phases() {
     t("critic forward", &mut || {
         critic.forward(&batch.obs, &batch.action).unwrap();
     });
+    let head = actor.head(&batch.obs).unwrap();
+    t("distribution rsample", &mut || {
+        let d = cspr::sac::distribution::SquashedGaussian::from_head(&head, 2, -20.0, 2.0).unwrap();
+        d.rsample(&eps).unwrap();
+    });
+    let x = Tensor::randn(0f32, 1.0, (b, 256), &dev).unwrap();
+    let w = Tensor::randn(0f32, 1.0, (256, 256), &dev).unwrap();
+    t("matmul [B,256]x[256,256]", &mut || {
+        x.matmul(&w).unwrap();
+    });
     t("critic target", &mut || {
         losses::critic_target(&actor, &target, &batch, &eps, 0.5, 0.99).unwrap();
     });

@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! The replay ring: insertion with wrap-around, uniform seeded sampling of whole transitions,
 //! host and device storage agreeing, bit-exact save/load, errors.
 use candle_core::Device;

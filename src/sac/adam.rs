@@ -159,7 +159,6 @@ fn cpu_adam(
 cpu::simd_kernel! {
     /// The update of [`Adam`] element by element; `k = [b1, 1 - b1, b2, 1 - b2, step_size,
     /// 1 / sqrt(1 - b2^t), eps]`. Appends to the (empty) outputs.
-    #[allow(clippy::too_many_arguments)]
     fn adam_slices(
         p: &[f32],
         g: &[f32],

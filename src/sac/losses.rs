@@ -4,8 +4,8 @@
 //!
 //! Equations: the paper's (Vu & Alsmadi) eq. 13 (actor objective), eq. 14 (Bellman equation of
 //! the critics), with the clipped double-Q and entropy terms of Haarnoja et al. 2018b, "Soft
-//! Actor-Critic Algorithms and Applications" (eq. 5 critic, eq. 7 actor, eq. 18 temperature),
-//! in the form stable-baselines computes them (the paper's library).
+//! Actor-Critic Algorithms and Applications", arXiv:1812.05905 (eq. 5 critic, eq. 7 / 9 actor,
+//! eq. 18 temperature), in the form stable-baselines computes them (the paper's library).
 use anyhow::Context;
 use candle_core::{DType, Tensor};
 
@@ -71,8 +71,8 @@ pub struct ActorLoss {
     pub grads: MlpGrads,
 }
 
-/// The actor loss, the negative of the paper's eq. 13 (2018b eq. 7, reparameterised) with the
-/// clipped double-Q: `J_pi = mean_b (alpha log pi(a_b|s_b) - min_i Q_i(s_b, a_b))`,
+/// The actor loss, the negative of the paper's eq. 13 (2018b eq. 7, in its reparameterised form
+/// 2018b eq. 9) with the clipped double-Q: `J_pi = mean_b (alpha log pi(a_b|s_b) - min_i Q_i(s_b, a_b))`,
 /// `a_b = tanh(mean(s_b) + std(s_b) eps_b)`. Gradients flow through the action into the actor
 /// only: the critics give input gradients, no weight gradients.
 pub fn actor_loss(actor: &Actor, critic: &Critic, obs: &Tensor, eps: &Tensor, alpha: f64) -> anyhow::Result<ActorLoss> {

@@ -5,7 +5,10 @@
 //! (weight gradients where only input gradients are needed, e.g. the critic inside the actor
 //! loss) and accumulates each into a fresh zero tensor. The SAC update is three small MLPs, so the
 //! backward pass is written out here, layer by layer, and tested against finite differences
-//! (`tests/sac_gradients.rs`).
+//! (`tests/sac_losses.rs`). Only what a loss needs runs: the critic-loss backward computes no
+//! input gradient of layer 0, the actor-loss backward through the critics no weight gradients,
+//! and there each row goes back through the one twin it took the minimum from
+//! ([`Mlp::input_grad_selected`], half the matmul work of both).
 //!
 //! Layout: an [`Mlp`] holds `members` networks of identical shape stacked along a leading axis
 //! (`weight: [members, in, out]`, `bias: [members, 1, out]`), so the twin critics run as one
@@ -13,8 +16,10 @@
 //! `[mean | log_std]` (both heads in one matmul).
 //!
 //! Kernels: on the CPU the element-wise parts (bias + activation, activation backward + bias
-//! gradient) are fused in-place loops over candle's storage ([`Kernels::CpuFused`]); on other
-//! devices, or when asked, the same arithmetic is spelled with stock candle ops
+//! gradient) are fused in-place loops over candle's storage, the narrow first layer (8-10
+//! inputs, where gemm is inefficient) is one fused loop forward and backward, and the
+//! one-output last layer of the critics is one pass backward ([`Kernels::CpuFused`]); on other
+//! devices, or when asked, the same arithmetic is spelled with stock candle ops and matmuls
 //! ([`Kernels::Generic`], the path CUDA takes; tests run both on the CPU and compare them).
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -894,12 +899,16 @@ pub(crate) mod cpu {
     /// both (a library call on CPUs without FMA).
     macro_rules! simd_kernel {
         ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
-            $(#[$m])* $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            $(#[$m])*
+            #[allow(clippy::too_many_arguments)]
+            $vis fn $name($($arg: $ty),*) $(-> $ret)? {
                 #[inline(always)]
+                #[allow(clippy::too_many_arguments)]
                 fn inner($($arg: $ty),*) $(-> $ret)? $body
                 #[cfg(target_arch = "x86_64")]
                 {
                     #[target_feature(enable = "avx2,fma")]
+                    #[allow(clippy::too_many_arguments)]
                     unsafe fn avx2($($arg: $ty),*) $(-> $ret)? { inner($($arg),*) }
                     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                         // SAFETY: the CPU has AVX2 (checked just above).

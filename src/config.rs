@@ -155,6 +155,8 @@ pub struct TaskConfig {
     pub action: ActionMode,
     /// Scale of the residual action (fraction of t_hi / 2).
     pub residual_scale: f64,
+    /// Factor on p_d - p in the relative observation.
+    pub obs_error_scale: f64,
 }
 
 impl Default for TaskConfig {
@@ -177,6 +179,7 @@ impl Default for TaskConfig {
             observation: Observation::Paper,
             action: ActionMode::Absolute,
             residual_scale: 1.0,
+            obs_error_scale: 1.0,
         }
     }
 }
@@ -234,6 +237,10 @@ pub struct TrainConfig {
     pub checkpoint_replay: bool,
     /// Stop after this many seconds of wall time (0: no limit); the run ends with a final eval.
     pub max_wall_s: f64,
+    /// Keep the policy that scores best on the selection set (`eval.select_episodes` pairs drawn
+    /// with seed `eval.seed + 1`, apart from the evaluation set) at each evaluation; export it as
+    /// policy.safetensors (the last one as last_policy.safetensors). SB3's EvalCallback does the same.
+    pub select_best: bool,
     /// Learning-rate schedule over `total_env_steps`: `constant` (the paper) or `linear` decay
     /// from the configured rates to `lr_final_fraction` of them.
     pub lr_schedule: LrSchedule,
@@ -260,6 +267,7 @@ impl Default for TrainConfig {
             checkpoint_interval: 20_000,
             checkpoint_replay: true,
             max_wall_s: 0.0,
+            select_best: false,
             lr_schedule: LrSchedule::Constant,
             lr_final_fraction: 0.1,
             episode_steps: 0,
@@ -280,11 +288,13 @@ pub struct EvalConfig {
     pub final_fraction: f64,
     /// Tension margin for a target to count as holdable at rest (fraction of t_hi kept free).
     pub hold_margin: f64,
+    /// Pairs of the selection set (`train.select_best`), drawn with seed `seed + 1`.
+    pub select_episodes: usize,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 12345, success_threshold: 0.01, final_fraction: 0.1, hold_margin: 0.0 }
+        Self { episodes: 100, seed: 12345, success_threshold: 0.01, final_fraction: 0.1, hold_margin: 0.0, select_episodes: 50 }
     }
 }
 
@@ -417,12 +427,16 @@ impl Config {
             ("task.k1", vec![t.k1, t.k2, t.k3]),
             ("task.terminate_penalty", vec![t.terminate_penalty]),
             ("task.residual_scale", vec![t.residual_scale]),
+            ("task.obs_error_scale", vec![t.obs_error_scale]),
             ("control.zeta", vec![self.control.zeta]),
         ];
         for (name, v) in finite {
             if v.iter().any(|x| !x.is_finite()) {
                 return Err(format!("`{name}` must be finite"));
             }
+        }
+        if !(t.obs_error_scale > 0.0) {
+            return Err("`task.obs_error_scale` must be positive".into());
         }
         if r.anchor1 == r.anchor2 {
             return Err("`robot.anchor1` and `robot.anchor2` must differ".into());
@@ -473,8 +487,8 @@ impl Config {
             return Err("`train.max_wall_s` must be >= 0".into());
         }
         let e = &self.eval;
-        if e.episodes == 0 {
-            return Err("`eval.episodes` must be at least 1".into());
+        if e.episodes == 0 || e.select_episodes == 0 {
+            return Err("`eval.episodes` and `eval.select_episodes` must be at least 1".into());
         }
         if !(e.final_fraction > 0.0 && e.final_fraction <= 1.0) {
             return Err("`eval.final_fraction` must be in (0, 1]".into());

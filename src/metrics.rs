@@ -28,6 +28,10 @@ pub struct MetricsRow {
     pub eval_mean_error: Option<f64>,
     pub eval_final_error: Option<f64>,
     pub eval_success: Option<f64>,
+    /// Latest score on the selection set (holdable final error + mean error, m; lower is better).
+    pub select_score: Option<f64>,
+    /// Env steps of the policy kept as the best so far.
+    pub best_env_steps: Option<u64>,
     /// Actions with a NaN in the interval (replaced by 0 in the env).
     pub invalid_actions: u64,
     /// Seconds in each stage since the start of the run.

@@ -17,6 +17,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// The best policy so far on the selection set (`train.select_best`).
+const BEST_POLICY: &str = "best_policy.safetensors";
+
 /// How many checkpoints a run keeps.
 const KEEP_CHECKPOINTS: usize = 2;
 
@@ -61,6 +64,9 @@ struct TrainerState {
     rng_word_pos: String,
     last_stats: Option<StatsRecord>,
     last_eval: Option<(f64, f64, f64)>,
+    last_select: Option<f64>,
+    /// Selection score and env steps of the best policy so far (`train.select_best`).
+    best: Option<(f64, u64)>,
     last_log_wall: f64,
     last_log_steps: u64,
     last_log_updates: u64,
@@ -130,6 +136,7 @@ pub struct Trainer {
     env: Box<dyn BatchedEnv>,
     eval_env: Option<Box<dyn BatchedEnv>>,
     eval_set: EvalSet,
+    select_env: Option<Box<dyn BatchedEnv>>,
     learner: Learner,
     replay: ReplayBuffer,
     obs: Vec<f32>,
@@ -179,6 +186,8 @@ impl Trainer {
             rng_word_pos: "0".into(),
             last_stats: None,
             last_eval: None,
+            last_select: None,
+            best: None,
             last_log_wall: 0.0,
             last_log_steps: 0,
             last_log_updates: 0,
@@ -191,6 +200,7 @@ impl Trainer {
             device,
             env,
             eval_env: None,
+            select_env: None,
             learner,
             replay,
             obs,
@@ -225,6 +235,14 @@ impl Trainer {
         let mut rng = ChaCha8Rng::from_seed(st.rng_seed);
         rng.set_word_pos(st.rng_word_pos.parse::<u128>().context("trainer.json: rng_word_pos")?);
         let metrics = MetricsLog::open(&dir.join("metrics.csv"), Some(st.env_steps))?;
+        let best_in_ckpt = ckpt.join(BEST_POLICY);
+        if best_in_ckpt.exists() {
+            let bytes = std::fs::read(&best_in_ckpt).with_context(|| format!("cannot read {}", best_in_ckpt.display()))?;
+            write_atomic(&dir.join(BEST_POLICY), &bytes)?;
+        } else if dir.join(BEST_POLICY).exists() {
+            // Written after the checkpoint by the run that crashed: not part of this state.
+            std::fs::remove_file(dir.join(BEST_POLICY))?;
+        }
         Ok(Self {
             eval_set: EvalSet::from_config(&cfg, cfg.eval.episodes, cfg.eval.seed),
             cfg,
@@ -232,6 +250,7 @@ impl Trainer {
             device,
             env,
             eval_env: None,
+            select_env: None,
             learner,
             replay,
             obs,
@@ -322,6 +341,40 @@ impl Trainer {
         Ok(report)
     }
 
+    /// Score the current policy on the selection set; keep it if it is the best so far.
+    fn select(&mut self) -> Result<()> {
+        let t = Instant::now();
+        if self.select_env.is_none() {
+            self.select_env = Some(env::make_env(&self.cfg, self.cfg.train.backend, self.cfg.eval.select_episodes)?);
+        }
+        let set = EvalSet::from_config(&self.cfg, self.cfg.eval.select_episodes, self.cfg.eval.seed.wrapping_add(1));
+        let env = self.select_env.as_mut().context("selection env")?;
+        let driver = Driver::Policy { actor: self.learner.actor(), device: &self.device };
+        let r = eval::evaluate(&self.cfg, env.as_mut(), &driver, &set)?;
+        let score = r.holdable.final_error + r.all.mean_error;
+        self.st.last_select = Some(score);
+        if score.is_finite() && self.st.best.is_none_or(|(b, _)| score < b) {
+            self.st.best = Some((score, self.st.env_steps));
+            self.export_policy(&self.dir.join(BEST_POLICY))?;
+        }
+        self.st.times.eval += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Evaluate an exported policy file on the evaluation set (the selected policy at the end).
+    fn evaluate_file(&mut self, path: &Path) -> Result<EvalReport> {
+        let t = Instant::now();
+        let (actor, _) = crate::sac::Actor::load_exported(path, &self.device)?;
+        if self.eval_env.is_none() {
+            self.eval_env = Some(env::make_env(&self.cfg, self.cfg.train.backend, self.eval_set.len())?);
+        }
+        let env = self.eval_env.as_mut().context("evaluation env")?;
+        let report = eval::evaluate(&self.cfg, env.as_mut(), &Driver::Policy { actor: &actor, device: &self.device }, &self.eval_set)?;
+        self.st.times.eval += t.elapsed().as_secs_f64();
+        self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
+        Ok(report)
+    }
+
     fn log_row(&mut self) -> Result<MetricsRow> {
         let iv = std::mem::take(&mut self.st.interval);
         let updates = self.learner.updates();
@@ -344,6 +397,8 @@ impl Trainer {
             eval_mean_error: self.st.last_eval.map(|e| e.0),
             eval_final_error: self.st.last_eval.map(|e| e.1),
             eval_success: self.st.last_eval.map(|e| e.2),
+            select_score: self.st.last_select,
+            best_env_steps: self.st.best.map(|b| b.1),
             invalid_actions: iv.invalid,
             time_env_s: self.st.times.env,
             time_transfer_s: self.st.times.transfer,
@@ -369,6 +424,7 @@ impl Trainer {
         let keep_replay = self.cfg.train.checkpoint_replay;
         let (learner, replay) = (&self.learner, &self.replay);
         let (obs, ep_returns) = (&self.obs, &self.ep_returns);
+        let best = self.dir.join(BEST_POLICY);
         let dir = checkpoint::save_checkpoint(&self.dir, self.st.env_steps, KEEP_CHECKPOINTS, |tmp| {
             learner.save(&tmp.join("learner.safetensors"))?;
             if keep_replay {
@@ -376,6 +432,9 @@ impl Trainer {
             }
             save_env_file(&tmp.join("env.safetensors"), &snap, obs, ep_returns)?;
             std::fs::write(tmp.join("trainer.json"), &state_json)?;
+            if best.exists() {
+                std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
+            }
             Ok(())
         })?;
         self.st.times.checkpoint += t.elapsed().as_secs_f64();
@@ -403,6 +462,9 @@ impl Trainer {
                     self.st.next_eval += self.cfg.train.eval_interval;
                 }
                 self.evaluate()?;
+                if self.cfg.train.select_best {
+                    self.select()?;
+                }
             }
             if self.st.env_steps >= self.st.next_log {
                 while self.st.next_log <= self.st.env_steps {
@@ -421,12 +483,22 @@ impl Trainer {
                 break;
             }
         }
-        let report = self.evaluate()?;
+        let policy_path = self.dir.join("policy.safetensors");
+        let report = if self.cfg.train.select_best {
+            self.select()?;
+            self.export_policy(&self.dir.join("last_policy.safetensors"))?;
+            let best_path = self.dir.join(BEST_POLICY);
+            let bytes = std::fs::read(&best_path).with_context(|| format!("cannot read {}", best_path.display()))?;
+            write_atomic(&policy_path, &bytes)?;
+            self.evaluate_file(&policy_path)?
+        } else {
+            self.export_policy(&policy_path)?;
+            self.evaluate()?
+        };
         self.st.wall_s = wall0 + start.elapsed().as_secs_f64();
         if self.st.interval.steps > 0 {
             self.log_row()?;
         }
-        self.export_policy(&self.dir.join("policy.safetensors"))?;
         write_eval_outputs(&self.dir, &report, self)?;
         self.checkpoint()?;
         progress.finish(&format!(
@@ -475,8 +547,15 @@ fn write_eval_outputs(dir: &Path, report: &EvalReport, trainer: &Trainer) -> Res
         updates: u64,
         wall_s: f64,
         times: &'a StageTimes,
+        /// Env steps of the exported policy (the selected one under `train.select_best`).
+        policy_env_steps: u64,
     }
     let out = Out {
+        policy_env_steps: if trainer.cfg.train.select_best {
+            trainer.st.best.map(|b| b.1).unwrap_or(trainer.st.env_steps)
+        } else {
+            trainer.st.env_steps
+        },
         report,
         env_steps: trainer.st.env_steps,
         updates: trainer.learner.updates(),

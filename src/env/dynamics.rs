@@ -34,6 +34,7 @@ pub struct Params {
     pub observation: Observation,
     pub action: ActionMode,
     pub residual_scale: f64,
+    pub obs_error_scale: f64,
 }
 
 impl Params {
@@ -61,6 +62,7 @@ impl Params {
             observation: t.observation,
             action: t.action,
             residual_scale: t.residual_scale,
+            obs_error_scale: t.obs_error_scale,
         }
     }
 }
@@ -224,7 +226,8 @@ pub fn observation(p: V2, v: V2, a: V2, target: V2, prm: &Params) -> [f64; 8] {
         Observation::Paper => [p.x, p.y, v.x, v.y, a.x, a.y, target.x, target.y],
         Observation::Relative => {
             let g = prm.gravity.norm().max(1e-12);
-            [target.x - p.x, target.y - p.y, v.x, v.y, a.x / g, a.y / g, target.x, target.y]
+            let s = prm.obs_error_scale;
+            [s * (target.x - p.x), s * (target.y - p.y), v.x, v.y, a.x / g, a.y / g, target.x, target.y]
         }
     }
 }
@@ -236,7 +239,8 @@ pub fn decode_observation(o: &[f64], prm: &Params) -> (V2, V2, V2) {
         Observation::Paper => (V2::new(o[0], o[1]), v, V2::new(o[4], o[5])),
         Observation::Relative => {
             let g = prm.gravity.norm().max(1e-12);
-            (V2::new(o[6] - o[0], o[7] - o[1]), v, V2::new(o[4] * g, o[5] * g))
+            let s = prm.obs_error_scale;
+            (V2::new(o[6] - o[0] / s, o[7] - o[1] / s), v, V2::new(o[4] * g, o[5] * g))
         }
     }
 }

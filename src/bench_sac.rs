@@ -6,6 +6,8 @@
 //! achieved rate of the update's matrix arithmetic (the flops of the matmuls one update runs,
 //! counted from the layer shapes, times the update rate), beside `matmul_gflops`, the rate of a
 //! plain candle matmul `[batch, 256] x [256, 256]` measured in the same run: the ceiling.
+//! On Linux it adds `cpu_share` (on-CPU time over wall time: below `threads` when other
+//! processes compete for the cores) and the rates per on-CPU second.
 use std::io::Write;
 use std::time::{Duration, Instant};
 
@@ -39,6 +41,39 @@ pub struct SacBenchResult {
     pub ceiling_fraction: f64,
     /// Matmul flops of one update.
     pub gflop_per_update: f64,
+    /// On-CPU time of this process over wall time during the timed updates (Linux, from
+    /// /proc; `threads` for an uncontended run, less when other processes share the cores).
+    pub cpu_share: Option<f64>,
+    /// Updates per second of this process's on-CPU time: less sensitive to other load than
+    /// `updates_per_s` (not to cache or memory-bandwidth sharing).
+    pub updates_per_cpu_s: Option<f64>,
+    /// The ceiling per second of on-CPU time.
+    pub matmul_gflops_per_cpu_s: Option<f64>,
+}
+
+/// Nanoseconds all threads of this process have run on a CPU (Linux schedstat), if available.
+pub fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for e in std::fs::read_dir("/proc/self/task").ok()? {
+        let p = e.ok()?.path().join("schedstat");
+        let s = std::fs::read_to_string(p).ok()?;
+        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
+/// Wall seconds and on-CPU seconds (if known) of `f`.
+fn timed<T>(device: &Device, f: impl FnOnce() -> Result<T>) -> Result<(T, f64, Option<f64>)> {
+    let c0 = process_cpu_ns();
+    let t0 = Instant::now();
+    let r = f()?;
+    device.synchronize()?;
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu = match (c0, process_cpu_ns()) {
+        (Some(a), Some(b)) if b > a => Some((b - a) as f64 * 1e-9),
+        _ => None,
+    };
+    Ok((r, wall, cpu))
 }
 
 pub fn device_name(device: &Device) -> &'static str {
@@ -78,19 +113,24 @@ fn time_per_call(target: Duration, min_reps: usize, device: &Device, mut f: impl
     Ok((t0.elapsed().as_secs_f64() / reps as f64, reps))
 }
 
-/// The ceiling: GFLOP/s of `[batch, 256] x [256, 256]` with candle.
-pub fn matmul_gflops(batch: usize, device: &Device) -> Result<f64> {
+/// The ceiling: GFLOP/s of `[batch, 256] x [256, 256]` with candle, per wall second and per
+/// on-CPU second (if known).
+pub fn matmul_gflops(batch: usize, device: &Device) -> Result<(f64, Option<f64>)> {
     let x = Tensor::randn(0f32, 1.0, (batch, 256), device)?;
     let w = Tensor::randn(0f32, 1.0, (256, 256), device)?;
     for _ in 0..3 {
         x.matmul(&w)?;
     }
     device.synchronize()?;
-    let (s, _) = time_per_call(Duration::from_millis(300), 5, device, || {
-        x.matmul(&w)?;
-        Ok(())
+    let flops = 2.0 * (batch * 256 * 256) as f64;
+    let ((_, reps), wall, cpu) = timed(device, || {
+        time_per_call(Duration::from_millis(300), 5, device, || {
+            x.matmul(&w)?;
+            Ok(())
+        })
     })?;
-    Ok(2.0 * (batch * 256 * 256) as f64 / s / 1e9)
+    let per = |s: f64| flops * reps as f64 / s / 1e9;
+    Ok((per(wall), cpu.map(per)))
 }
 
 /// Runs the benchmark for each batch size and writes one line per size (JSON objects with
@@ -103,8 +143,8 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
     if !json {
         writeln!(
             out,
-            "{:>6} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9}",
-            "device", "threads", "batch", "updates", "updates/s", "samples/s", "GFLOP/s", "matmul GFLOP/s", "fraction"
+            "{:>6} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9} {:>9}",
+            "device", "threads", "batch", "updates", "updates/s", "samples/s", "GFLOP/s", "matmul GFLOP/s", "fraction", "cpu share"
         )?;
     }
     for &b in batches {
@@ -115,17 +155,17 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
             learner.update(&rb.sample(b)?)?;
         }
         device.synchronize()?;
-        let t0 = Instant::now();
-        for _ in 0..updates {
-            let batch = rb.sample(b)?;
-            learner.update(&batch)?;
-        }
-        device.synchronize()?;
-        let dt = t0.elapsed().as_secs_f64();
+        let ((), dt, cpu) = timed(device, || {
+            for _ in 0..updates {
+                let batch = rb.sample(b)?;
+                learner.update(&batch)?;
+            }
+            Ok(())
+        })?;
         let ups = updates as f64 / dt;
         let flops = learner.update_flops(b);
         let gflops = flops * ups / 1e9;
-        let ceiling = matmul_gflops(b, device)?;
+        let (ceiling, ceiling_cpu) = matmul_gflops(b, device)?;
         let r = SacBenchResult {
             device: device_name(device).to_string(),
             threads,
@@ -137,13 +177,16 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
             matmul_gflops: ceiling,
             ceiling_fraction: gflops / ceiling,
             gflop_per_update: flops / 1e9,
+            cpu_share: cpu.map(|c| c / dt),
+            updates_per_cpu_s: cpu.map(|c| updates as f64 / c),
+            matmul_gflops_per_cpu_s: ceiling_cpu,
         };
         if json {
             writeln!(out, "{}", serde_json::to_string(&r)?)?;
         } else {
             writeln!(
                 out,
-                "{:>6} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}%",
+                "{:>6} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}% {:>9}",
                 r.device,
                 r.threads,
                 r.batch,
@@ -152,7 +195,8 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
                 r.samples_per_s,
                 r.gflops,
                 r.matmul_gflops,
-                100.0 * r.ceiling_fraction
+                100.0 * r.ceiling_fraction,
+                r.cpu_share.map(|c| format!("{c:.2}")).unwrap_or_else(|| "-".into())
             )?;
         }
         out.flush()?;

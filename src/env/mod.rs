@@ -2,12 +2,14 @@
 //! `gpu` (WGSL kernel through wgpu) and `cpu` (the f64 reference, many environments).
 pub mod cpu;
 pub mod dynamics;
+pub mod gpu;
 pub mod rng;
 
 pub use cpu::CpuEnv;
 pub use dynamics::Params;
+pub use gpu::GpuEnv;
 
-use crate::config::{Backend, Config};
+use crate::config::{Backend, Config, ControlConfig};
 
 /// Observation floats per environment: [p, v, a, p_d] (or the relative layout).
 pub const OBS_DIM: usize = 8;
@@ -80,16 +82,82 @@ pub trait BatchedEnv {
     fn set_record_tension(&mut self, on: bool);
     fn snapshot(&mut self) -> anyhow::Result<EnvSnapshot>;
     fn restore(&mut self, snap: &EnvSnapshot) -> anyhow::Result<()>;
+    /// Step all environments once under the computed-tension PD controller (`control.rs`;
+    /// `shaders/control.wgsl` on the gpu), computed inside the env: the same as stepping with
+    /// `Input::Tensions` from a `control::PdController` refreshed every step. The default
+    /// implementation says the backend does not have it.
+    fn step_pd(&mut self, ctrl: &ControlConfig) -> anyhow::Result<&StepOutput> {
+        let _ = ctrl;
+        anyhow::bail!("{}: step_pd (the PD controller inside the env) is not implemented for this backend", self.describe())
+    }
 }
 
 /// Build the backend named by `backend` for `num_envs` environments.
 pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
     match backend {
-        Backend::Cpu => Ok(Box::new(CpuEnv::new(cfg, num_envs)?)),
+        Backend::Cpu => Ok(Box::new(CpuBackend::new(CpuEnv::new(cfg, num_envs)?))),
         Backend::Gpu => make_gpu_env(cfg, num_envs),
     }
 }
 
-fn make_gpu_env(_cfg: &Config, _num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
-    anyhow::bail!("the gpu backend is not built yet")
+/// The `cpu` backend as `make_env` builds it: a `CpuEnv` plus, for `step_pd`, the controller of
+/// `control.rs` (`PdController` -> `Input::Tensions`). Its episode starts are refreshed at step 0
+/// and re-taken from the current positions after `reset`, `reset_to` and `restore`, as the gpu
+/// backend does (shaders/control.wgsl).
+pub struct CpuBackend {
+    env: CpuEnv,
+    pd: Option<crate::control::PdController>,
+}
+
+impl CpuBackend {
+    pub fn new(env: CpuEnv) -> Self {
+        Self { env, pd: None }
+    }
+    pub fn inner(&self) -> &CpuEnv {
+        &self.env
+    }
+}
+
+impl BatchedEnv for CpuBackend {
+    fn num_envs(&self) -> usize {
+        self.env.num_envs()
+    }
+    fn describe(&self) -> String {
+        self.env.describe()
+    }
+    fn reset(&mut self, seed: u64) -> anyhow::Result<Vec<f32>> {
+        self.pd = None;
+        self.env.reset(seed)
+    }
+    fn reset_to(&mut self, starts: &[[f64; 2]], targets: &[[f64; 2]]) -> anyhow::Result<Vec<f32>> {
+        self.pd = None;
+        self.env.reset_to(starts, targets)
+    }
+    fn step(&mut self, input: Input<'_>) -> anyhow::Result<&StepOutput> {
+        self.env.step(input)
+    }
+    fn set_record_tension(&mut self, on: bool) {
+        self.env.set_record_tension(on)
+    }
+    fn snapshot(&mut self) -> anyhow::Result<EnvSnapshot> {
+        self.env.snapshot()
+    }
+    fn restore(&mut self, snap: &EnvSnapshot) -> anyhow::Result<()> {
+        self.pd = None;
+        self.env.restore(snap)
+    }
+    fn step_pd(&mut self, ctrl: &ControlConfig) -> anyhow::Result<&StepOutput> {
+        let states = self.env.states();
+        let pd = self.pd.get_or_insert_with(|| crate::control::PdController::new(ctrl, states));
+        if pd.ctrl != *ctrl {
+            pd.ctrl = ctrl.clone();
+        }
+        let prm = *self.env.params();
+        let t = pd.tensions(self.env.states(), &prm);
+        self.env.step(Input::Tensions(&t))
+    }
+}
+
+fn make_gpu_env(cfg: &Config, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
+    Ok(Box::new(GpuEnv::new(cfg, num_envs)?))
 }

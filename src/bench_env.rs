@@ -1,0 +1,228 @@
+//! `cspr bench env`: environment throughput of each backend, integrator and batch size.
+//!
+//! Two numbers per row, in environment steps per second (N environments x steps / seconds):
+//! * `env_steps_per_s`: the full per-step path the trainer uses, `BatchedEnv::step` with host
+//!   actions: upload the actions, dispatch, read back obs, rewards, flags and errors (and the
+//!   final observations when episodes end);
+//! * `kernel_env_steps_per_s`: the physics alone. gpu: `GpuEnv::step_kernel_only`, actions
+//!   generated on the device, `kernel_steps_per_dispatch` steps per invocation with the state in
+//!   registers, nothing read back until the end. cpu: the f64 step loop (`dynamics::step` with
+//!   auto-reset) over the states, without building any output.
+//!
+//! One JSON object per line with `--json`, else an aligned table.
+use crate::config::{Backend, Config, Integrator};
+use crate::env::dynamics::{self, EnvState, Params};
+use crate::env::gpu::{GpuEnv, GpuEnvOptions};
+use crate::env::{rng, BatchedEnv, CpuEnv, Input, ACT_DIM};
+use crate::gpu::GpuContext;
+use anyhow::{Context as _, Result};
+use rand::{Rng, SeedableRng};
+use std::io::Write;
+use std::time::Instant;
+
+/// Steps per invocation of the gpu kernel-only path (capped by the number of steps). Long
+/// dispatches are fine on lavapipe; a desktop GPU's watchdog allows seconds per dispatch.
+pub const KERNEL_STEPS_PER_DISPATCH: u32 = 100;
+
+/// One measured row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BenchRow {
+    pub backend: Backend,
+    pub adapter: String,
+    pub integrator: Integrator,
+    pub envs: usize,
+    pub steps: u32,
+    pub env_steps_per_s: f64,
+    pub kernel_env_steps_per_s: Option<f64>,
+    pub kernel_steps_per_dispatch: Option<u32>,
+    pub workgroup_size: Option<u32>,
+    /// gpu: the kernel writes into host-mapped memory (no staging copy).
+    pub mapped: Option<bool>,
+}
+
+fn backend_name(b: Backend) -> &'static str {
+    match b {
+        Backend::Gpu => "gpu",
+        Backend::Cpu => "cpu",
+    }
+}
+
+fn integrator_name(i: Integrator) -> &'static str {
+    match i {
+        Integrator::Euler => "euler",
+        Integrator::Rk4 => "rk4",
+    }
+}
+
+impl BenchRow {
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "backend": backend_name(self.backend),
+            "adapter": self.adapter,
+            "integrator": integrator_name(self.integrator),
+            "envs": self.envs,
+            "steps": self.steps,
+            "env_steps_per_s": self.env_steps_per_s,
+            "kernel_env_steps_per_s": self.kernel_env_steps_per_s,
+            "kernel_steps_per_dispatch": self.kernel_steps_per_dispatch,
+            "workgroup_size": self.workgroup_size,
+            "mapped": self.mapped,
+        })
+    }
+}
+
+/// Fixed random actions in [-1, 1] for `n` environments.
+fn bench_actions(n: usize) -> Vec<f32> {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(0x5EED);
+    (0..n * ACT_DIM).map(|_| r.random_range(-1.0f32..1.0)).collect()
+}
+
+/// Warm-up steps before timing (pipelines compiled, caches warm).
+fn warmup(steps: u32) -> u32 {
+    (steps / 10).clamp(1, 10)
+}
+
+/// Time `steps` full steps of `env`.
+fn time_full(env: &mut dyn BatchedEnv, steps: u32) -> Result<f64> {
+    let n = env.num_envs();
+    let actions = bench_actions(n);
+    env.reset(0)?;
+    for _ in 0..warmup(steps) {
+        env.step(Input::Actions(&actions))?;
+    }
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        env.step(Input::Actions(&actions))?;
+    }
+    Ok(n as f64 * steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// The cpu kernel: the reference step loop without outputs (one thread).
+pub fn cpu_step_loop(states: &mut [EnvState], actions: &[f32], seed: u64, prm: &Params) -> f64 {
+    let mut total = 0.0;
+    for (i, s) in states.iter_mut().enumerate() {
+        let r = dynamics::step(s, [actions[2 * i] as f64, actions[2 * i + 1] as f64], prm);
+        total += r.reward;
+        if r.terminated || r.truncated {
+            *s = rng::reset_state(seed, i as u32, s.episode + 1, prm);
+        }
+    }
+    total
+}
+
+fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> f64 {
+    let prm = Params::from_config(cfg);
+    let mut states: Vec<EnvState> = (0..n as u32).map(|i| rng::reset_state(0, i, 0, &prm)).collect();
+    let actions = bench_actions(n);
+    let mut sink = 0.0;
+    for _ in 0..warmup(steps) {
+        sink += cpu_step_loop(&mut states, &actions, 0, &prm);
+    }
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        sink += cpu_step_loop(&mut states, &actions, 0, &prm);
+    }
+    let rate = n as f64 * steps as f64 / t0.elapsed().as_secs_f64();
+    std::hint::black_box(sink);
+    rate
+}
+
+/// Time the gpu kernel alone: `steps` steps, `per_dispatch` per invocation.
+pub fn time_gpu_kernel(env: &mut GpuEnv, steps: u32, per_dispatch: u32) -> Result<f64> {
+    env.reset(0)?;
+    env.step_kernel_only(warmup(steps).min(per_dispatch.max(1)), per_dispatch)?;
+    let t0 = Instant::now();
+    env.step_kernel_only(steps, per_dispatch)?;
+    Ok(env.num_envs() as f64 * steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// Measure one row.
+pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: usize, steps: u32) -> Result<BenchRow> {
+    let mut cfg = cfg.clone();
+    cfg.task.integrator = integrator;
+    let steps = steps.max(1);
+    match backend {
+        Backend::Cpu => {
+            let mut env = CpuEnv::new(&cfg, envs)?;
+            let full = time_full(&mut env, steps)?;
+            let kernel = time_cpu_kernel(&cfg, envs, steps);
+            Ok(BenchRow {
+                backend,
+                adapter: "cpu (f64 reference, 1 thread)".into(),
+                integrator,
+                envs,
+                steps,
+                env_steps_per_s: full,
+                kernel_env_steps_per_s: Some(kernel),
+                kernel_steps_per_dispatch: None,
+                workgroup_size: None,
+                mapped: None,
+            })
+        }
+        Backend::Gpu => {
+            let ctx = GpuContext::shared()?;
+            let mut env = GpuEnv::with_context(ctx.clone(), &cfg, envs, GpuEnvOptions::default())?;
+            let full = time_full(&mut env, steps)?;
+            let per = KERNEL_STEPS_PER_DISPATCH.min(steps);
+            let kernel = time_gpu_kernel(&mut env, steps, per)?;
+            Ok(BenchRow {
+                backend,
+                adapter: ctx.adapter_name(),
+                integrator,
+                envs,
+                steps,
+                env_steps_per_s: full,
+                kernel_env_steps_per_s: Some(kernel),
+                kernel_steps_per_dispatch: Some(per),
+                workgroup_size: Some(env.workgroup_size()),
+                mapped: Some(env.is_mapped_path()),
+            })
+        }
+    }
+}
+
+/// `cspr bench env`: every (backend, integrator, envs) combination, one line each.
+pub fn bench_env(
+    cfg: &Config,
+    envs: &[usize],
+    steps: u32,
+    backends: &[Backend],
+    integrators: &[Integrator],
+    json: bool,
+    out: &mut dyn Write,
+) -> Result<()> {
+    if !json {
+        writeln!(
+            out,
+            "{:<8} {:<6} {:>9} {:>7} {:>16} {:>16}  adapter",
+            "backend", "integ", "envs", "steps", "env_steps/s", "kernel_steps/s"
+        )?;
+    }
+    for &backend in backends {
+        for &integrator in integrators {
+            for &n in envs {
+                let row = bench_one(cfg, backend, integrator, n, steps).with_context(|| {
+                    format!("bench env: {} {} with {n} environments", backend_name(backend), integrator_name(integrator))
+                })?;
+                if json {
+                    writeln!(out, "{}", row.to_json())?;
+                } else {
+                    let k = row.kernel_env_steps_per_s.map(|k| format!("{k:.3e}")).unwrap_or_else(|| "-".into());
+                    writeln!(
+                        out,
+                        "{:<8} {:<6} {:>9} {:>7} {:>16.3e} {:>16}  {}",
+                        backend_name(backend),
+                        integrator_name(integrator),
+                        n,
+                        steps,
+                        row.env_steps_per_s,
+                        k,
+                        row.adapter
+                    )?;
+                }
+                out.flush()?;
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,147 @@
+//! Host/WGSL agreement that needs no adapter (runs everywhere, CI included): the shader program
+//! parses and validates (naga, as wgpu does), the uniform `Params` and the storage `EnvState`
+//! have exactly the Rust layouts, the WGSL files carry the functions of their Rust twins name for
+//! name, and the buffer-size planning refuses what an adapter cannot serve.
+use cspr::env::gpu::{dispatch_size, max_envs_for_limits};
+use cspr::gpu::shader::{self, GpuEnvState, GpuParams};
+use wgpu::naga;
+
+fn module() -> naga::Module {
+    let src = shader::shader_source();
+    match naga::front::wgsl::parse_str(&src) {
+        Ok(m) => m,
+        Err(e) => panic!("shader does not parse:\n{}", e.emit_to_string(&src)),
+    }
+}
+
+#[test]
+fn shader_parses_and_validates() {
+    let m = module();
+    let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
+    if let Err(e) = v.validate(&m) {
+        panic!("shader does not validate:\n{}", e.emit_to_string(&shader::shader_source()));
+    }
+    let entries: Vec<&str> = m.entry_points.iter().map(|e| e.name.as_str()).collect();
+    for want in [shader::ENTRY_STEP, shader::ENTRY_RESET_DONE, shader::ENTRY_RESET, shader::ENTRY_STARTS, shader::ENTRY_BENCH, shader::ENTRY_RNG] {
+        assert!(entries.contains(&want), "entry point {want} missing: {entries:?}");
+    }
+    let overrides: Vec<String> = m.overrides.iter().filter_map(|(_, o)| o.name.clone()).collect();
+    let prm = cspr::env::Params::from_config(&cspr::config::Config::default());
+    let spec = shader::Specialisation { workgroup_size: 64, input_mode: 0, record_tension: false, reference: 0 };
+    for (name, _) in shader::override_constants(&prm, spec) {
+        assert!(overrides.iter().any(|o| o == name), "override {name} not declared in WGSL: {overrides:?}");
+    }
+}
+
+/// (member name, offset) of the WGSL struct `name`, and its size.
+fn wgsl_struct(m: &naga::Module, name: &str) -> (Vec<(String, u32)>, u32) {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(m.to_ctx()).expect("layout");
+    for (h, ty) in m.types.iter() {
+        if ty.name.as_deref() == Some(name) {
+            if let naga::TypeInner::Struct { members, span } = &ty.inner {
+                let _ = &layouter[h];
+                let ms = members.iter().map(|mm| (mm.name.clone().unwrap_or_default(), mm.offset)).collect();
+                return (ms, *span);
+            }
+        }
+    }
+    panic!("struct {name} not found in the WGSL module");
+}
+
+fn check_struct(name: &str, rust: &[(&str, usize)], rust_size: usize) {
+    let m = module();
+    let (wgsl, span) = wgsl_struct(&m, name);
+    let w: Vec<(String, usize)> = wgsl.iter().map(|(n, o)| (n.clone(), *o as usize)).collect();
+    let r: Vec<(String, usize)> = rust.iter().map(|(n, o)| (n.to_string(), *o)).collect();
+    assert_eq!(w, r, "{name}: WGSL members/offsets (left) differ from Rust (right)");
+    assert_eq!(span as usize, rust_size, "{name}: WGSL size {span} != Rust size {rust_size}");
+}
+
+#[test]
+fn params_uniform_layout_matches_wgsl() {
+    check_struct("Params", &shader::gpu_params_offsets(), std::mem::size_of::<GpuParams>());
+    // Uniform buffers need a size that is a multiple of 16.
+    assert_eq!(std::mem::size_of::<GpuParams>() % 16, 0);
+}
+
+#[test]
+fn env_state_layout_matches_wgsl() {
+    check_struct("EnvState", &shader::gpu_env_state_offsets(), std::mem::size_of::<GpuEnvState>());
+    assert_eq!(std::mem::size_of::<GpuEnvState>(), 40);
+}
+
+/// `pub fn` names of a Rust source file (top level and impl blocks alike).
+fn rust_fns(src: &str) -> Vec<String> {
+    src.lines()
+        .filter_map(|l| l.trim_start().strip_prefix("pub fn "))
+        .map(|rest| rest.split(|c: char| c == '(' || c == '<').next().unwrap_or("").to_string())
+        .collect()
+}
+
+fn wgsl_fns(m: &naga::Module) -> Vec<String> {
+    m.functions.iter().filter_map(|(_, f)| f.name.clone()).collect()
+}
+
+#[test]
+fn wgsl_mirrors_the_rust_functions_name_for_name() {
+    let m = module();
+    let have = wgsl_fns(&m);
+    // Rust-only by nature: constructors, batch helpers, host bookkeeping.
+    let host_only = [
+        "from_config", "new", "pd_tensions_batch", "refresh_starts", "starts", "tensions_of", "classify_targets",
+        "draw_unit_f64", "decode_observation",
+    ];
+    let files = [
+        ("src/env/dynamics.rs", include_str!("../src/env/dynamics.rs")),
+        ("src/env/rng.rs", include_str!("../src/env/rng.rs")),
+        ("src/control.rs", include_str!("../src/control.rs")),
+    ];
+    let mut missing = Vec::new();
+    for (file, src) in files {
+        for f in rust_fns(src) {
+            // `step` is a WGSL builtin: the kernel's twin of dynamics::step is `env_step`.
+            let wgsl_name = if f == "step" { "env_step".to_string() } else { f.clone() };
+            if host_only.contains(&f.as_str()) || (file == "src/control.rs" && f == "tensions") {
+                continue;
+            }
+            if !have.contains(&wgsl_name) {
+                missing.push(format!("{file}: {f}"));
+            }
+        }
+    }
+    assert!(missing.is_empty(), "functions without a WGSL twin: {missing:?}");
+}
+
+#[test]
+fn dispatch_goes_2d_past_the_per_dimension_limit() {
+    assert_eq!(dispatch_size(1, 64, 65535), Some((1, 1)));
+    assert_eq!(dispatch_size(64, 64, 65535), Some((1, 1)));
+    assert_eq!(dispatch_size(65, 64, 65535), Some((2, 1)));
+    assert_eq!(dispatch_size(1 << 20, 64, 65535), Some((16384, 1)));
+    // 70000 workgroups of 1: two rows.
+    let (x, y) = dispatch_size(70_000, 1, 65535).unwrap();
+    assert_eq!((x, y), (35_000, 2));
+    assert!(x as u64 * y as u64 >= 70_000);
+    // Covering, never more than one extra row's worth.
+    for n in [65_535u64 * 64 + 1, 10_000_000, 123_456_789] {
+        let (x, y) = dispatch_size(n, 64, 65535).unwrap();
+        assert!(x <= 65535 && y <= 65535);
+        assert!((x as u64 * y as u64) * 64 >= n);
+        assert!(((x as u64) * (y as u64 - 1)) * 64 < n);
+    }
+    assert_eq!(dispatch_size(u64::MAX / 2, 1, 65535), None);
+}
+
+#[test]
+fn env_count_is_limited_by_the_binding_size() {
+    let mut l = wgpu::Limits::default();
+    l.max_storage_buffer_binding_size = 128 << 20; // lavapipe
+    l.max_buffer_size = (1 << 31) - 1;
+    l.max_storage_buffers_per_shader_stage = 8;
+    // The 40-byte state binding is the largest per environment.
+    assert_eq!(max_envs_for_limits(&l), (128 << 20) / 40);
+    assert!(max_envs_for_limits(&l) >= 1 << 20, "lavapipe must serve 1,048,576 environments");
+    l.max_storage_buffers_per_shader_stage = 4;
+    assert_eq!(max_envs_for_limits(&l), 0, "5 storage bindings cannot run on 4");
+}

@@ -47,6 +47,10 @@ struct Params {
     kd: f32,
     ref_time: f32,
     inv_ref_time: f32,
+    obs_error_scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 // Below this cable length the unit vector is taken as zero (the mass sits on the anchor).
@@ -280,7 +284,7 @@ fn observation(p: vec2f, v: vec2f, a: vec2f, p_d: vec2f) -> Obs {
     if (OBSERVATION == 0u) {
         return Obs(vec4f(p, v), vec4f(a, p_d));
     }
-    return Obs(vec4f(p_d - p, v), vec4f(a * prm.inv_g_norm, p_d));
+    return Obs(vec4f(prm.obs_error_scale * (p_d - p), v), vec4f(a * prm.inv_g_norm, p_d));
 }
 
 // Clamp raw tensions (N) to [0, t_hi]; a NaN becomes 0 and is reported.

@@ -304,3 +304,56 @@ fn constant_tensions_with_walls_euler() {
 fn constant_tensions_with_walls_rk4() {
     constant_tensions_windowed(Integrator::Rk4);
 }
+
+/// The other task choices: relative observation (with a scaled error), residual actions, the
+/// `half` tension mapping, rewards r1 and r2; windowed over 600 steps like the random-action
+/// episode. Every observation component is compared (the relative error scaled back).
+#[test]
+fn other_task_modes() {
+    use cspr::config::{ActionMode, Observation, Reward, TensionMapping};
+    let Some(ctx) = gpu_common::gpu_or_skip("gpu_parity other task modes") else { return };
+    for (reward, integrator) in [(Reward::R1, Integrator::Rk4), (Reward::R2, Integrator::Euler)] {
+        let mut cfg = config(integrator);
+        cfg.task.observation = Observation::Relative;
+        cfg.task.obs_error_scale = 7.5;
+        cfg.task.action = ActionMode::Residual;
+        cfg.task.residual_scale = 0.5;
+        cfg.task.reward = reward;
+        cfg.robot.tension_mapping = TensionMapping::Half;
+        let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
+        let mut c = CpuEnv::new(&cfg, N).expect("cpu env");
+        let og = g.reset(21).expect("reset");
+        let oc = c.reset(21).expect("reset");
+        let d0 = og.iter().zip(&oc).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(d0 <= 7.5 * 4.0 * TOL_RESET, "{reward:?}: reset observations differ by {d0}");
+        let mut r = ChaCha8Rng::seed_from_u64(22);
+        let mut worst = [0.0f32; OBS_DIM];
+        for step in 0..600 {
+            if step % WINDOW == 0 && step > 0 {
+                c.restore(&g.snapshot().expect("snapshot")).expect("restore");
+            }
+            let a = random_actions(&mut r, N);
+            let og = g.step(Input::Actions(&a)).expect("gpu step").clone();
+            let oc = c.step(Input::Actions(&a)).expect("cpu step").clone();
+            assert_eq!(og.flags, oc.flags, "{reward:?}: flags at step {step}");
+            for i in 0..N {
+                for k in 0..OBS_DIM {
+                    let (x, y) = (og.obs[OBS_DIM * i + k], oc.obs[OBS_DIM * i + k]);
+                    // a / |g| is relative to size, like the acceleration elsewhere.
+                    let d = if k == 4 || k == 5 { (x - y).abs() / (1.0 + y.abs()) } else { (x - y).abs() };
+                    worst[k] = worst[k].max(d);
+                }
+                // r1 = -eps, r2 = -eps^2 with eps < 2.5 m: |dr| <= 5 |d eps|.
+                let de = (og.error[i] - oc.error[i]).abs();
+                let dr = (og.reward[i] - oc.reward[i]).abs();
+                assert!(dr <= 5.0 * de + 1e-5, "{reward:?} step {step} env {i}: reward {} vs {}", og.reward[i], oc.reward[i]);
+            }
+        }
+        let w: Vec<String> = worst.iter().map(|x| format!("{x:.2e}")).collect();
+        println!("gpu_parity other modes {reward:?}: worst deviation per observation component {}", w.join(" "));
+        assert!(worst[0] <= 7.5 * TOL_POS && worst[1] <= 7.5 * TOL_POS, "scaled error {worst:?}");
+        assert!(worst[2] <= 0.5 && worst[3] <= 0.5, "velocities {worst:?}");
+        assert!(worst[4] <= TOL_ACC && worst[5] <= TOL_ACC, "a / g {worst:?}");
+        assert!(worst[6] <= TOL_RESET && worst[7] <= TOL_RESET, "targets {worst:?}");
+    }
+}

@@ -593,9 +593,9 @@ impl GpuEnv {
         self.flush_params();
         let mut enc = self.encoder(k.label());
         self.encode(&mut enc, k, self.n as u64, 1)?;
-        let (obs_mode, inv_g) = (self.prm.observation, self.gp.inv_g_norm);
+        let (obs_mode, gp) = (self.prm.observation, self.gp);
         self.submit_and_read(enc, self.states_range(), |b| {
-            with_states(b, |st| st.iter().flat_map(|s| shader::observe(s, obs_mode, inv_g)).collect())
+            with_states(b, |st| st.iter().flat_map(|s| shader::observe(s, obs_mode, &gp)).collect())
         })
     }
 
@@ -612,7 +612,7 @@ impl GpuEnv {
         let lay = self.layout;
         let end = if self.record_tension { lay.tension_end() } else { lay.main_end() };
         let record = self.record_tension;
-        let (obs_mode, inv_g) = (self.prm.observation, self.gp.inv_g_norm);
+        let (obs_mode, gp) = (self.prm.observation, self.gp);
         let mut out = std::mem::take(&mut self.out);
         let res = self.submit_and_read(enc, 0..end, |b| {
             let s = lay.scalars as usize;
@@ -627,7 +627,7 @@ impl GpuEnv {
             let mut any_done = false;
             with_states(&b[..lay.states_end() as usize], |st| {
                 for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
-                    row.copy_from_slice(&shader::observe(s, obs_mode, inv_g));
+                    row.copy_from_slice(&shader::observe(s, obs_mode, &gp));
                     if out.flags[i] & DONE != 0 {
                         out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(row);
                         any_done = true;
@@ -646,12 +646,12 @@ impl GpuEnv {
     fn auto_reset(&mut self, out: &mut StepOutput) -> Result<()> {
         let mut enc = self.encoder("cspr auto-reset");
         self.encode(&mut enc, Kernel::ResetDone, self.n as u64, 1)?;
-        let (obs_mode, inv_g) = (self.prm.observation, self.gp.inv_g_norm);
+        let (obs_mode, gp) = (self.prm.observation, self.gp);
         self.submit_and_read(enc, self.states_range(), |b| {
             with_states(b, |st| {
                 for (i, f) in out.flags.iter().enumerate() {
                     if f & DONE != 0 {
-                        out.obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&shader::observe(&st[i], obs_mode, inv_g));
+                        out.obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&shader::observe(&st[i], obs_mode, &gp));
                     }
                 }
             })
@@ -882,6 +882,6 @@ pub fn from_gpu_state(s: &GpuEnvState) -> super::dynamics::EnvState {
 }
 
 /// The observation the gpu backend reports for a device state (`shader::observe`).
-pub fn observe_state(s: &GpuEnvState, observation: Observation, inv_g_norm: f32) -> [f32; OBS_DIM] {
-    shader::observe(s, observation, inv_g_norm)
+pub fn observe_state(s: &GpuEnvState, observation: Observation, gp: &GpuParams) -> [f32; OBS_DIM] {
+    shader::observe(s, observation, gp)
 }

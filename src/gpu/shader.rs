@@ -92,6 +92,11 @@ pub struct GpuParams {
     pub kd: f32,
     pub ref_time: f32,
     pub inv_ref_time: f32,
+    /// The relative observation's scale of the position error.
+    pub obs_error_scale: f32,
+    pub _pad0: u32,
+    pub _pad1: u32,
+    pub _pad2: u32,
 }
 
 /// Field names and offsets of [`GpuParams`], for the layout test.
@@ -103,7 +108,7 @@ pub fn gpu_params_offsets() -> Vec<(&'static str, usize)> {
         anchor1, anchor2, gravity, mass, inv_mass, t_hi, t_scale, dt, half_dt, half_dt_sq, sixth_dt,
         terminate_penalty, residual_scale, k, start_lo, start_span, target_lo, target_span, walls_lo,
         walls_hi, walls_centre, inv_g_norm, n, episode_steps, seed_lo, seed_hi, aux, kp, kd, ref_time,
-        inv_ref_time,
+        inv_ref_time, obs_error_scale, _pad0, _pad1, _pad2,
     )
 }
 
@@ -153,6 +158,10 @@ impl GpuParams {
             kd: 0.0,
             ref_time: 1.0,
             inv_ref_time: 1.0,
+            obs_error_scale: prm.obs_error_scale as f32,
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
         };
         g.set_control(&ctrl);
         g
@@ -200,16 +209,17 @@ pub fn gpu_env_state_offsets() -> Vec<(&'static str, usize)> {
 }
 
 /// physics.wgsl `observation` of a device state, evaluated on the host in f32 with the same
-/// operations (a copy, or one subtraction / multiplication per component), hence bit for bit
-/// what the kernel would write.
-pub fn observe(s: &GpuEnvState, observation: Observation, inv_g_norm: f32) -> [f32; 8] {
+/// operations (a copy, or a subtraction and a multiplication per component), hence what the
+/// kernel would write, from the uniform's constants.
+pub fn observe(s: &GpuEnvState, observation: Observation, gp: &GpuParams) -> [f32; 8] {
     let [px, py] = s.p;
     let [vx, vy] = s.v;
     let [ax, ay] = s.a;
     let [tx, ty] = s.target;
+    let (k, g) = (gp.obs_error_scale, gp.inv_g_norm);
     match observation {
         Observation::Paper => [px, py, vx, vy, ax, ay, tx, ty],
-        Observation::Relative => [tx - px, ty - py, vx, vy, ax * inv_g_norm, ay * inv_g_norm, tx, ty],
+        Observation::Relative => [k * (tx - px), k * (ty - py), vx, vy, ax * g, ay * g, tx, ty],
     }
 }
 

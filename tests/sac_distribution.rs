@@ -3,17 +3,24 @@
 //! against a histogram of its own samples.
 use candle_core::{Device, Tensor};
 use cspr::sac::distribution::SquashedGaussian;
+use cspr::sac::Kernels;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 const LN_SQRT_2PI: f64 = 0.918_938_533_204_672_7;
 
-fn dist(mean: &[f32], log_std: &[f32]) -> SquashedGaussian {
+const KERNELS: [Kernels; 2] = [Kernels::CpuFused, Kernels::Generic];
+
+fn dist_k(mean: &[f32], log_std: &[f32], k: Kernels) -> SquashedGaussian {
     let b = mean.len();
     let head: Vec<f32> = mean.iter().zip(log_std).flat_map(|(&m, &s)| [m, s]).collect();
     let head = Tensor::from_vec(head, (b, 2), &Device::Cpu).unwrap();
-    SquashedGaussian::from_head(&head, 1, -20.0, 2.0).unwrap()
+    SquashedGaussian::with_kernels(&head, 1, -20.0, 2.0, k).unwrap()
+}
+
+fn dist(mean: &[f32], log_std: &[f32]) -> SquashedGaussian {
+    dist_k(mean, log_std, Kernels::CpuFused)
 }
 
 /// `log p_A(a)` for `a = tanh(u)`, `u ~ N(mean, std)`, by the change of variables
@@ -64,9 +71,9 @@ fn histogram_of_samples_matches_the_density() {
     let n = 400_000;
     let bins = 40;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for &(mean, log_std) in &[(0.3f32, -0.5f32), (1.2, 0.7), (-0.4, -1.5)] {
+    for (&(mean, log_std), k) in [(0.3f32, -0.5f32), (1.2, 0.7), (-0.4, -1.5), (0.3, -0.5)].iter().zip([KERNELS[0], KERNELS[0], KERNELS[0], KERNELS[1]]) {
         let eps: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
-        let d = dist(&vec![mean; n], &vec![log_std; n]);
+        let d = dist_k(&vec![mean; n], &vec![log_std; n], k);
         let s = d.rsample(&Tensor::from_vec(eps, (n, 1), &Device::Cpu).unwrap()).unwrap();
         let actions = s.action.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let mut counts = vec![0usize; bins];
@@ -129,6 +136,42 @@ fn mode_is_tanh_of_the_mean_and_log_std_is_clamped() {
     let d = SquashedGaussian::from_head(&head, 1, -20.0, 2.0).unwrap();
     let mode = d.mode().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(mode, vec![0.5f32.tanh(), (-2.0f32).tanh()]);
-    let ls = d.log_std.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let ls = d.log_std().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(ls, vec![2.0, -20.0]);
+}
+
+#[test]
+fn fused_and_generic_sampling_agree() {
+    // Two action dims, some log-stds beyond the bounds, large |u| included.
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let b = 500;
+    let head: Vec<f32> = (0..b * 4).map(|i| { let z: f32 = StandardNormal.sample(&mut rng); z * if i % 4 >= 2 { 3.0 } else { 6.0 } }).collect();
+    let head = Tensor::from_vec(head, (b, 4), &Device::Cpu).unwrap();
+    let eps: Vec<f32> = (0..b * 2).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let eps = Tensor::from_vec(eps, (b, 2), &Device::Cpu).unwrap();
+    let da: Vec<f32> = (0..b * 2).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let da = Tensor::from_vec(da, (b, 2), &Device::Cpu).unwrap();
+    let mut out = vec![];
+    for k in KERNELS {
+        let d = SquashedGaussian::with_kernels(&head, 2, -2.0, 1.0, k).unwrap();
+        let s = d.rsample(&eps).unwrap();
+        let g = d.rsample_backward(&s, &da, 0.37).unwrap();
+        let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        out.push((v(&s.action), v(&s.log_prob), v(&g)));
+    }
+    for (x, y) in [(&out[0].0, &out[1].0), (&out[0].1, &out[1].1), (&out[0].2, &out[1].2)] {
+        for (a, b) in x.iter().zip(y) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+    }
+    // Clamped entries get no log-std gradient.
+    let g = &out[0].2;
+    let h = head.to_vec2::<f32>().unwrap();
+    for r in 0..b {
+        for j in 0..2 {
+            if !(-2.0..=1.0).contains(&h[r][2 + j]) {
+                assert_eq!(g[r * 4 + 2 + j], 0.0);
+            }
+        }
+    }
 }

@@ -78,11 +78,12 @@ pub struct ActorLoss {
 pub fn actor_loss(actor: &Actor, critic: &Critic, obs: &Tensor, eps: &Tensor, alpha: f64) -> anyhow::Result<ActorLoss> {
     let b = obs.dim(0)? as f64;
     let (head, actor_tape) = actor.mlp.forward_taped(obs)?;
-    let dist = super::distribution::SquashedGaussian::from_head(
+    let dist = super::distribution::SquashedGaussian::with_kernels(
         &head.squeeze(0)?,
         actor.act_dim,
         actor.log_std_min,
         actor.log_std_max,
+        actor.mlp.kernels,
     )?;
     let s: SquashedSample = dist.rsample(eps)?;
     let (q, critic_tape) = critic.forward_taped(obs, &s.action)?; // [2, B, 1]

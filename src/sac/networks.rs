@@ -594,7 +594,7 @@ impl Actor {
 
     /// The action distribution at `obs`.
     pub fn distribution(&self, obs: &Tensor) -> anyhow::Result<SquashedGaussian> {
-        SquashedGaussian::from_head(&self.head(obs)?, self.act_dim, self.log_std_min, self.log_std_max)
+        SquashedGaussian::with_kernels(&self.head(obs)?, self.act_dim, self.log_std_min, self.log_std_max, self.mlp.kernels)
     }
 
     /// `tanh(mean)`, `[B, act_dim]`, in `[-1, 1]`.

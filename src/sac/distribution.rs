@@ -164,7 +164,7 @@ impl SquashedGaussian {
             let mut out = Vec::with_capacity(2 * b * a);
             for r in 0..b {
                 let row = r * a..(r + 1) * a;
-                let du = |j: usize| da[j] * (act[j] * act[j] * -1.0 + 1.0) + act[j] * c2;
+                let du = |j: usize| da[j] * (1.0 - act[j] * act[j]) + act[j] * c2;
                 out.extend(row.clone().map(du));
                 out.extend(row.map(|j| (du(j) * se[j] - c) * pass[j]));
             }

@@ -144,20 +144,26 @@ fn choose(instance: &wgpu::Instance, backends: wgpu::Backends) -> Result<(Vec<wg
 impl GpuContext {
     /// Create the context from the environment (see the module doc).
     pub fn from_env() -> Result<Self> {
+        Self::from_env_with(std::env::var("CSPR_GPU_NO_MAPPED").is_err())
+    }
+
+    /// As `from_env`; `allow_mapped = false` forces the staging-copy path even on unified memory
+    /// (tests compare both paths; `CSPR_GPU_NO_MAPPED=1` does it for `from_env`).
+    pub fn from_env_with(allow_mapped: bool) -> Result<Self> {
         let backends = backends_from_env();
         let instance = make_instance(backends);
         let (mut adapters, i, reason) = choose(&instance, backends)?;
         let adapter = adapters.swap_remove(i);
-        Self::from_adapter(instance, adapter, reason)
+        Self::from_adapter(instance, adapter, reason, allow_mapped)
     }
 
-    /// Open a device on `adapter` with all the limits the adapter offers.
-    pub fn from_adapter(instance: wgpu::Instance, adapter: wgpu::Adapter, reason: String) -> Result<Self> {
+    /// Open a device on `adapter` with all the limits the adapter offers; buffers are mapped
+    /// directly (no staging copies) when `allow_mapped` and the adapter has unified memory.
+    pub fn from_adapter(instance: wgpu::Instance, adapter: wgpu::Adapter, reason: String, allow_mapped: bool) -> Result<Self> {
         let info = adapter.get_info();
         let unified = matches!(info.device_type, wgpu::DeviceType::Cpu | wgpu::DeviceType::IntegratedGpu);
-        let mappable_primary = unified
-            && adapter.features().contains(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS)
-            && std::env::var("CSPR_GPU_NO_MAPPED").is_err();
+        let mappable_primary =
+            allow_mapped && unified && adapter.features().contains(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS);
         let required_features = if mappable_primary {
             wgpu::Features::MAPPABLE_PRIMARY_BUFFERS
         } else {

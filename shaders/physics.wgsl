@@ -65,7 +65,7 @@ fn is_finite_f32(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
 }
 
-// One robot's state between steps (src/env/dynamics.rs `EnvState`; 40 bytes, `GpuEnvState`).
+// One robot's state between steps (src/env/dynamics.rs `EnvState`; stored as step.wgsl `EnvRow`).
 struct EnvState {
     p: vec2f,
     v: vec2f,

@@ -1,14 +1,16 @@
 // The batched step kernels: one invocation per environment. Concatenated after rng.wgsl,
 // physics.wgsl and control.wgsl (src/gpu/shader.rs `shader_source`).
 //
-// Buffers (src/env/gpu.rs): one io buffer bound in sections, `states` [n] EnvState |
-// `scal_out` [3n] u32 (reward bits | flags | error bits) | `tension_out` [n] vec2f; `inputs` [n]
-// vec2f (actions or tensions); `starts` [n] vec2f (the PD controller's episode starts).
+// Buffers (src/env/gpu.rs): one io buffer bound in sections, `states` [n] EnvRow |
+// `tension_out` [n] vec2f; `inputs` [n] vec2f (actions or tensions); `starts` [n] vec2f (the
+// PD controller's episode starts).
 //
-// The observation is not written by the kernels: it is a function of the state (physics.wgsl
-// `observation`, a copy or one f32 operation per component) that the host evaluates, bit for
-// bit, on the state it reads back. Every storage access costs a per-lane loop on lavapipe, so
-// `step_main` touches only what changes: it loads p, v, p_d, step and stores p, v, a, step.
+// An EnvRow is the state and the last step's outputs in three vec4s. Every storage access
+// instruction costs a loop over the SIMD lanes on lavapipe (Mesa 22; the components of a vector
+// inside one iteration), so a step moves whole vec4s, read-write ones apart from write-only
+// ones: 3 loads (pv, tsk, the input) and 3 stores (pv, tsk, out). The observation is not
+// written: it is a function of the state (physics.wgsl `observation`) that the host evaluates on
+// the state it reads back.
 
 // Workgroup size: set once, from Rust (`gpu::shader::WORKGROUP_SIZE` or the env's option).
 override WG: u32 = 64u;
@@ -21,12 +23,24 @@ const FLAG_TERMINATED: u32 = 1u;
 const FLAG_TRUNCATED: u32 = 2u;
 const FLAG_INVALID_ACTION: u32 = 4u;
 
+// `GpuEnvState` of src/gpu/shader.rs, 48 bytes: pv = (p, v); tsk = (bits of p_d, step | flags
+// << FLAG_SHIFT, episode); out = (a, reward, error) of the last step.
+struct EnvRow {
+    pv: vec4f,
+    tsk: vec4u,
+    out: vec4f,
+}
+
+// The step counter shares its word with the flags (episode_steps < 2^FLAG_SHIFT, checked by
+// the host).
+const FLAG_SHIFT: u32 = 29u;
+const STEP_MASK: u32 = 0x1fffffffu;
+
 @group(0) @binding(0) var<uniform> prm: Params;
-@group(0) @binding(1) var<storage, read_write> states: array<EnvState>;
+@group(0) @binding(1) var<storage, read_write> states: array<EnvRow>;
 @group(0) @binding(2) var<storage, read> inputs: array<vec2f>;
-@group(0) @binding(3) var<storage, read_write> scal_out: array<u32>;
-@group(0) @binding(4) var<storage, read_write> tension_out: array<vec2f>;
-@group(0) @binding(5) var<storage, read_write> starts: array<vec2f>;
+@group(0) @binding(3) var<storage, read_write> tension_out: array<vec2f>;
+@group(0) @binding(4) var<storage, read_write> starts: array<vec2f>;
 
 // Environment index of an invocation; the dispatch is 2-D when n / WG exceeds the largest
 // workgroup count of one dimension (rows of nwg.x * WG invocations).
@@ -40,10 +54,16 @@ fn result_flags(r: StepResult) -> u32 {
         | select(0u, FLAG_INVALID_ACTION, r.invalid_action);
 }
 
-fn write_scalars(i: u32, rew: f32, flags: u32, error: f32) {
-    scal_out[i] = bitcast<u32>(rew);
-    scal_out[prm.n + i] = flags;
-    scal_out[2u * prm.n + i] = bitcast<u32>(error);
+fn unpack_state(pv: vec4f, tsk: vec4u, a: vec2f) -> EnvState {
+    return EnvState(pv.xy, pv.zw, a, bitcast<vec2f>(tsk.xy), tsk.z & STEP_MASK, tsk.w);
+}
+
+fn pack_task(s: EnvState, flags: u32) -> vec4u {
+    return vec4u(bitcast<vec2u>(s.p_d), s.step | (flags << FLAG_SHIFT), s.episode);
+}
+
+fn store_state(i: u32, s: EnvState, flags: u32, rew: f32, error: f32) {
+    states[i] = EnvRow(vec4f(s.p, s.v), pack_task(s, flags), vec4f(s.a, rew, error));
 }
 
 // One step of every environment: input -> tension -> integrate -> walls -> reward ->
@@ -55,7 +75,8 @@ fn step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups)
     if (i >= prm.n) {
         return;
     }
-    var s = EnvState(states[i].p, states[i].v, vec2f(0.0), states[i].p_d, states[i].step, 0u);
+    let tsk = states[i].tsk;
+    var s = unpack_state(states[i].pv, tsk, vec2f(0.0));
     var r: StepResult;
     if (INPUT_MODE == 0u) {
         r = env_step(&s, inputs[i]);
@@ -64,11 +85,9 @@ fn step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups)
     } else {
         r = step_pd(&s, i);
     }
-    states[i].p = s.p;
-    states[i].v = s.v;
-    states[i].a = s.a;
-    states[i].step = s.step;
-    write_scalars(i, r.reward, result_flags(r), r.error);
+    states[i].pv = vec4f(s.p, s.v);
+    states[i].tsk = pack_task(s, result_flags(r));
+    states[i].out = vec4f(s.a, r.reward, r.error);
     if (RECORD_TENSION) {
         tension_out[i] = r.tension;
     }
@@ -81,8 +100,11 @@ fn reset_done_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workg
     if (i >= prm.n) {
         return;
     }
-    if ((scal_out[prm.n + i] & (FLAG_TERMINATED | FLAG_TRUNCATED)) != 0u) {
-        states[i] = reset_state(i, states[i].episode + 1u);
+    let tsk = states[i].tsk;
+    let flags = tsk.z >> FLAG_SHIFT;
+    if ((flags & (FLAG_TERMINATED | FLAG_TRUNCATED)) != 0u) {
+        let out = states[i].out;
+        store_state(i, reset_state(i, tsk.w + 1u), flags, out.z, out.w);
     }
 }
 
@@ -94,7 +116,7 @@ fn reset_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
         return;
     }
     let s = reset_state(i, 0u);
-    states[i] = s;
+    store_state(i, s, 0u, 0.0, 0.0);
     starts[i] = s.p;
 }
 
@@ -106,7 +128,7 @@ fn starts_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroup
     if (i >= prm.n) {
         return;
     }
-    starts[i] = states[i].p;
+    starts[i] = states[i].pv.xy;
 }
 
 // Benchmark actions, generated on the device: uniform in [-1, 1) from the hash chain.
@@ -125,7 +147,8 @@ fn bench_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
     if (i >= prm.n) {
         return;
     }
-    var s = states[i];
+    let row = states[i];
+    var s = unpack_state(row.pv, row.tsk, row.out.xy);
     var key = episode_key(~prm.seed_lo, prm.seed_hi, i, s.episode);
     var total = 0.0;
     var flags = 0u;
@@ -154,16 +177,21 @@ fn bench_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
             key = episode_key(~prm.seed_lo, prm.seed_hi, i, s.episode);
         }
     }
-    write_scalars(i, total, flags, error);
-    states[i] = s;
+    store_state(i, s, flags, total, error);
 }
 
-// Test kernel: scal_out[j] = draw_u32(seed, j / 4, prm.aux, j % 4) for j < 3n.
+// Test kernel: states[i].tsk = draw_u32(seed, i, prm.aux, k) for k = 0..4 (overwrites the rows).
 @compute @workgroup_size(WG)
 fn rng_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups) nwg: vec3u) {
-    let j = env_index(gid, nwg);
-    if (j >= 3u * prm.n) {
+    let i = env_index(gid, nwg);
+    if (i >= prm.n) {
         return;
     }
-    scal_out[j] = draw_u32(prm.seed_lo, prm.seed_hi, j >> 2u, prm.aux, j & 3u);
+    let d = vec4u(
+        draw_u32(prm.seed_lo, prm.seed_hi, i, prm.aux, 0u),
+        draw_u32(prm.seed_lo, prm.seed_hi, i, prm.aux, 1u),
+        draw_u32(prm.seed_lo, prm.seed_hi, i, prm.aux, 2u),
+        draw_u32(prm.seed_lo, prm.seed_hi, i, prm.aux, 3u),
+    );
+    states[i].tsk = d;
 }

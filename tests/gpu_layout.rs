@@ -66,9 +66,23 @@ fn params_uniform_layout_matches_wgsl() {
 }
 
 #[test]
-fn env_state_layout_matches_wgsl() {
-    check_struct("EnvState", &shader::gpu_env_state_offsets(), std::mem::size_of::<GpuEnvState>());
-    assert_eq!(std::mem::size_of::<GpuEnvState>(), 40);
+fn env_row_layout_matches_wgsl() {
+    let m = module();
+    let (wgsl, span) = wgsl_struct(&m, "EnvRow");
+    assert_eq!(span as usize, std::mem::size_of::<GpuEnvState>(), "EnvRow size vs GpuEnvState");
+    assert_eq!(std::mem::size_of::<GpuEnvState>(), 48);
+    let layout = shader::gpu_env_state_layout();
+    assert_eq!(wgsl.len(), layout.len());
+    for ((name, off), (want, want_off, fields)) in wgsl.iter().zip(&layout) {
+        assert_eq!((name.as_str(), *off as usize), (*want, *want_off), "EnvRow member");
+        // Each vec4 member holds its Rust fields contiguously.
+        let mut at = *want_off;
+        for (field, o, size) in fields {
+            assert_eq!(*o, at, "GpuEnvState::{field} is not where EnvRow.{want} holds it");
+            at += size;
+        }
+        assert_eq!(at, want_off + 16, "EnvRow.{want} is a vec4");
+    }
 }
 
 /// `pub fn` names of a Rust source file (top level and impl blocks alike).
@@ -139,9 +153,9 @@ fn env_count_is_limited_by_the_binding_size() {
     l.max_storage_buffer_binding_size = 128 << 20; // lavapipe
     l.max_buffer_size = (1 << 31) - 1;
     l.max_storage_buffers_per_shader_stage = 8;
-    // The 40-byte state binding is the largest per environment.
-    assert_eq!(max_envs_for_limits(&l), (128 << 20) / 40);
+    // The 48-byte state rows are the largest binding per environment.
+    assert_eq!(max_envs_for_limits(&l), (128 << 20) / 48);
     assert!(max_envs_for_limits(&l) >= 1 << 20, "lavapipe must serve 1,048,576 environments");
-    l.max_storage_buffers_per_shader_stage = 4;
-    assert_eq!(max_envs_for_limits(&l), 0, "5 storage bindings cannot run on 4");
+    l.max_storage_buffers_per_shader_stage = 3;
+    assert_eq!(max_envs_for_limits(&l), 0, "4 storage bindings cannot run on 3");
 }

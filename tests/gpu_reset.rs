@@ -24,7 +24,7 @@ fn rng_draws_are_bit_exact() {
     for &seed in &seeds {
         for &episode in &episodes {
             let got = g.rng_draws(seed, episode).expect("rng draws");
-            assert_eq!(got.len(), 3 * n);
+            assert_eq!(got.len(), 4 * n);
             for (j, &d) in got.iter().enumerate() {
                 let (env, k) = ((j / 4) as u32, (j % 4) as u32);
                 let want = draw_u32(seed, env, episode, k);

@@ -41,10 +41,12 @@ fn garbage_states(r: &mut ChaCha8Rng) -> Vec<GpuEnvState> {
         .map(|_| GpuEnvState {
             p: [garbage_f32(r, -3.0, 3.0, 0.04), garbage_f32(r, -3.0, 3.0, 0.04)],
             v: [garbage_f32(r, -50.0, 50.0, 0.04), garbage_f32(r, -50.0, 50.0, 0.04)],
-            a: [9.81, 0.0],
             target: [r.random_range(0.0..1.0), r.random_range(-0.3..0.3)],
-            step: r.random_range(0..3000),
+            step_flags: r.random_range(0..3000),
             episode: 0,
+            a: [9.81, 0.0],
+            reward: 0.0,
+            error: 0.0,
         })
         .collect()
 }

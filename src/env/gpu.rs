@@ -4,12 +4,12 @@
 //! snapshot/restore), at f32 precision. Buffers and pipelines are created once (pipelines on
 //! first use of a kernel); a step writes the inputs, dispatches one kernel and reads back:
 //!
-//! * one io buffer holds, in 256-byte aligned sections, the states [N] (40 bytes each) |
-//!   reward [N] f32, flags [N] u32, error [N] f32 | tension [N*2] f32;
-//! * every step reads back states..error in one range (and tension when recording); the
-//!   observation is built on the host from the state (`shader::observe`, bit for bit the WGSL
-//!   `observation`), which keeps the kernel's storage traffic (a per-lane loop per component on
-//!   lavapipe) to what changes;
+//! * one io buffer holds, in 256-byte aligned sections, the rows [N] (48 bytes: the state and the
+//!   last step's flags, reward, error) | tension [N*2] f32;
+//! * every step reads back the rows in one range (and tension when recording); the observation
+//!   is built on the host from the state (`shader::observe`, the WGSL `observation` in the same
+//!   f32 operations), which keeps the kernel's storage traffic (a loop over the SIMD lanes per
+//!   access on lavapipe) to 3 vec4 loads and 3 stores;
 //! * only when some flag says an episode ended: the final observations are those rows, then
 //!   `reset_done_main` resets those environments and their new states are read back.
 //!
@@ -30,7 +30,6 @@ use std::sync::Arc;
 /// Bytes per environment of each binding.
 const STATE_BYTES: u64 = std::mem::size_of::<GpuEnvState>() as u64;
 const INPUT_BYTES: u64 = (ACT_DIM * 4) as u64;
-const SCALAR_BYTES: u64 = 12;
 const TENSION_BYTES: u64 = (ACT_DIM * 4) as u64;
 const START_BYTES: u64 = 8;
 /// Section alignment inside the io buffer (>= every adapter's storage offset alignment).
@@ -47,7 +46,6 @@ fn align_up(x: u64, a: u64) -> u64 {
 pub struct IoLayout {
     pub n: u64,
     pub states: u64,
-    pub scalars: u64,
     pub tension: u64,
     pub total: u64,
 }
@@ -55,17 +53,16 @@ pub struct IoLayout {
 impl IoLayout {
     pub fn new(n: u64, align: u64) -> Self {
         let states = 0;
-        let scalars = align_up(states + STATE_BYTES * n, align);
-        let tension = align_up(scalars + SCALAR_BYTES * n, align);
+        let tension = align_up(states + STATE_BYTES * n, align);
         let total = align_up(tension + TENSION_BYTES * n, align);
-        Self { n, states, scalars, tension, total }
+        Self { n, states, tension, total }
     }
     pub fn states_end(&self) -> u64 {
         self.states + STATE_BYTES * self.n
     }
-    /// End of what every step reads back: states, reward, flags, error.
+    /// End of what every step reads back: the rows (state, flags, reward, error).
     pub fn main_end(&self) -> u64 {
-        self.scalars + SCALAR_BYTES * self.n
+        self.states_end()
     }
     /// End of what a recording step reads back (tension too).
     pub fn tension_end(&self) -> u64 {
@@ -104,7 +101,6 @@ fn check_limits(n: u64, limits: &wgpu::Limits, wg: u32) -> std::result::Result<(
     let bindings = [
         ("state", STATE_BYTES * n),
         ("input", INPUT_BYTES * n),
-        ("reward/flags/error", SCALAR_BYTES * n),
         ("tension", TENSION_BYTES * n),
         ("episode start", START_BYTES * n),
     ];
@@ -132,8 +128,8 @@ fn check_limits(n: u64, limits: &wgpu::Limits, wg: u32) -> std::result::Result<(
             limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_x
         ));
     }
-    // rng_main covers 3n invocations, u32 indices.
-    if 3 * n > u32::MAX as u64 || dispatch_size(3 * n, wg, limits.max_compute_workgroups_per_dimension).is_none() {
+    // u32 indices (2n + 1 for the vec2 arrays), 2-D dispatch.
+    if 2 * n + 1 > u32::MAX as u64 || dispatch_size(n, wg, limits.max_compute_workgroups_per_dimension).is_none() {
         return Err(format!("{n} environments exceed the dispatch grid (u32 indices, 2-D workgroups)"));
     }
     Ok(())
@@ -235,7 +231,7 @@ pub struct GpuEnv {
     /// Mappable staging buffer the inputs are written into on the copy path (on the mapped path
     /// the input buffer itself is mapped: None).
     upload: Option<wgpu::Buffer>,
-    /// States | scalars | tension (sections bound separately).
+    /// Rows | error | tension (sections bound separately).
     io_buf: wgpu::Buffer,
     /// Staging buffer of the copy path (None on the mapped path).
     readback: Option<wgpu::Buffer>,
@@ -278,6 +274,13 @@ impl GpuEnv {
         let groups = dispatch_size(n, wg, limits.max_compute_workgroups_per_dimension)
             .ok_or_else(|| anyhow!("{num_envs} environments exceed the dispatch grid of {adapter}"))?;
         let prm = Params::from_config(cfg);
+        if prm.episode_steps > shader::MAX_EPISODE_STEPS {
+            bail!(
+                "task.episode_steps = {} is above the gpu backend's {} (its step counter shares a word with the flags)",
+                prm.episode_steps,
+                shader::MAX_EPISODE_STEPS
+            );
+        }
         let mut gp = GpuParams::new(&prm, num_envs as u32);
         gp.set_control(&cfg.control);
         let layout = IoLayout::new(n, SECTION_ALIGN.max(limits.min_storage_buffer_offset_alignment as u64));
@@ -361,7 +364,6 @@ impl GpuEnv {
                     },
                     storage(shader::BINDING_STATES, false),
                     storage(shader::BINDING_INPUTS, true),
-                    storage(shader::BINDING_SCALARS, false),
                     storage(shader::BINDING_TENSION, false),
                     storage(shader::BINDING_STARTS, false),
                 ],
@@ -380,7 +382,6 @@ impl GpuEnv {
                     entry(shader::BINDING_PARAMS, params_buf.as_entire_binding()),
                     entry(shader::BINDING_STATES, section(layout.states, STATE_BYTES * n)),
                     entry(shader::BINDING_INPUTS, input_buf.as_entire_binding()),
-                    entry(shader::BINDING_SCALARS, section(layout.scalars, SCALAR_BYTES * n)),
                     entry(shader::BINDING_TENSION, section(layout.tension, TENSION_BYTES * n)),
                     entry(shader::BINDING_STARTS, starts_buf.as_entire_binding()),
                 ],
@@ -615,10 +616,6 @@ impl GpuEnv {
         let (obs_mode, gp) = (self.prm.observation, self.gp);
         let mut out = std::mem::take(&mut self.out);
         let res = self.submit_and_read(enc, 0..end, |b| {
-            let s = lay.scalars as usize;
-            fill(&mut out.reward, &b[s..s + 4 * n]);
-            fill(&mut out.flags, &b[s + 4 * n..s + 8 * n]);
-            fill(&mut out.error, &b[s + 8 * n..s + 12 * n]);
             if record {
                 let t = lay.tension as usize;
                 out.tension.resize(n * ACT_DIM, 0.0);
@@ -628,7 +625,11 @@ impl GpuEnv {
             with_states(&b[..lay.states_end() as usize], |st| {
                 for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
                     row.copy_from_slice(&shader::observe(s, obs_mode, &gp));
-                    if out.flags[i] & DONE != 0 {
+                    out.reward[i] = s.reward;
+                    out.error[i] = s.error;
+                    let flags = s.flags();
+                    out.flags[i] = flags;
+                    if flags & DONE != 0 {
                         out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(row);
                         any_done = true;
                     }
@@ -702,10 +703,10 @@ impl GpuEnv {
         self.dispatch_and_observe(Kernel::Starts)
     }
 
-    /// Draws `draw_u32(seed, env, episode, k)` computed on the device for envs 0..3n/4,
-    /// k = 0..4, in that order (tests hold them against `env::rng`). Leaves the step outputs
-    /// (reward, flags, error) on the device overwritten.
+    /// Draws `draw_u32(seed, env, episode, k)` computed on the device for every env and
+    /// k = 0..4, in that order (tests hold them against `env::rng`). The env's state is kept.
     pub fn rng_draws(&mut self, seed: u64, episode: u32) -> Result<Vec<u32>> {
+        let keep = self.read_states()?;
         let saved = self.gp;
         self.gp.set_seed(seed);
         self.gp.aux = episode;
@@ -713,12 +714,17 @@ impl GpuEnv {
         self.flush_params();
         let n = self.n as u64;
         let mut enc = self.encoder("cspr rng draws");
-        let range = self.layout.scalars..self.layout.scalars + SCALAR_BYTES * n;
-        let r = self
-            .encode(&mut enc, Kernel::Rng, 3 * n, 1)
-            .and_then(|_| self.submit_and_read(enc, range, bytemuck::pod_collect_to_vec::<u8, u32>));
+        let range = self.states_range();
+        let r = self.encode(&mut enc, Kernel::Rng, n, 1).and_then(|_| {
+            self.submit_and_read(enc, range, |b| {
+                with_states(b, |st| {
+                    st.iter().flat_map(|s| [s.target[0].to_bits(), s.target[1].to_bits(), s.step_flags, s.episode]).collect()
+                })
+            })
+        });
         self.gp = saved;
         self.params_dirty = true;
+        self.ctx.queue.write_buffer(&self.io_buf, self.layout.states, bytemuck::cast_slice(&keep));
         r
     }
 
@@ -828,7 +834,7 @@ impl BatchedEnv for GpuEnv {
         for s in &states {
             let e = from_gpu_state(s);
             snap.state.extend_from_slice(&[e.p.x, e.p.y, e.v.x, e.v.y, e.a.x, e.a.y, e.target.x, e.target.y]);
-            snap.step.push(s.step);
+            snap.step.push(s.step());
             snap.episode.push(s.episode);
         }
         Ok(snap)
@@ -841,6 +847,9 @@ impl BatchedEnv for GpuEnv {
         if snap.state.len() != n * 8 || snap.step.len() != n || snap.episode.len() != n {
             bail!("snapshot holds {} environments, this env has {n}", snap.step.len());
         }
+        if let Some(s) = snap.step.iter().find(|&&s| s > shader::MAX_EPISODE_STEPS) {
+            bail!("snapshot step counter {s} above the gpu backend's {}", shader::MAX_EPISODE_STEPS);
+        }
         self.seed = snap.seed;
         self.gp.set_seed(snap.seed);
         self.params_dirty = true;
@@ -851,10 +860,12 @@ impl BatchedEnv for GpuEnv {
                 GpuEnvState {
                     p: [f(0), f(1)],
                     v: [f(2), f(3)],
-                    a: [f(4), f(5)],
                     target: [f(6), f(7)],
-                    step: snap.step[i],
+                    step_flags: snap.step[i],
                     episode: snap.episode[i],
+                    a: [f(4), f(5)],
+                    reward: 0.0,
+                    error: 0.0,
                 }
             })
             .collect();
@@ -865,7 +876,16 @@ impl BatchedEnv for GpuEnv {
 /// An f64 reference state rounded to the device's f32 state.
 pub fn to_gpu_state(s: &super::dynamics::EnvState) -> GpuEnvState {
     let f = |v: V2| [v.x as f32, v.y as f32];
-    GpuEnvState { p: f(s.p), v: f(s.v), a: f(s.a), target: f(s.target), step: s.step, episode: s.episode }
+    GpuEnvState {
+        p: f(s.p),
+        v: f(s.v),
+        target: f(s.target),
+        step_flags: s.step & shader::MAX_EPISODE_STEPS,
+        episode: s.episode,
+        a: f(s.a),
+        reward: 0.0,
+        error: 0.0,
+    }
 }
 
 /// A device state widened to the f64 reference state (exact).
@@ -876,7 +896,7 @@ pub fn from_gpu_state(s: &GpuEnvState) -> super::dynamics::EnvState {
         v: w(s.v),
         a: w(s.a),
         target: w(s.target),
-        step: s.step,
+        step: s.step(),
         episode: s.episode,
     }
 }

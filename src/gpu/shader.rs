@@ -50,11 +50,10 @@ pub const INPUT_PD: u32 = 2;
 pub const BINDING_PARAMS: u32 = 0;
 pub const BINDING_STATES: u32 = 1;
 pub const BINDING_INPUTS: u32 = 2;
-pub const BINDING_SCALARS: u32 = 3;
-pub const BINDING_TENSION: u32 = 4;
-pub const BINDING_STARTS: u32 = 5;
+pub const BINDING_TENSION: u32 = 3;
+pub const BINDING_STARTS: u32 = 4;
 /// Storage bindings per kernel (all of group 0 but the uniform).
-pub const STORAGE_BINDINGS: u32 = 5;
+pub const STORAGE_BINDINGS: u32 = 4;
 
 /// The uniform `Params` of physics.wgsl (f32; derived values computed in f64 first).
 #[repr(C)]
@@ -183,28 +182,62 @@ impl GpuParams {
     }
 }
 
-/// `EnvState` of physics.wgsl (40 bytes): p, v, a, target, step, episode.
+/// Bits of `GpuEnvState::step_flags` above the step counter (step.wgsl FLAG_SHIFT).
+pub const FLAG_SHIFT: u32 = 29;
+/// Largest episode length the packed step counter holds.
+pub const MAX_EPISODE_STEPS: u32 = (1 << FLAG_SHIFT) - 1;
+
+/// One environment as stored on the device (step.wgsl `EnvRow`, 48 bytes = 3 vec4): the state
+/// (p, v, target, step, episode, a) and the last step's flags, reward and error.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct GpuEnvState {
     pub p: [f32; 2],
     pub v: [f32; 2],
-    pub a: [f32; 2],
     pub target: [f32; 2],
-    pub step: u32,
+    /// Steps taken in this episode | FLAG_* bits of the last step << FLAG_SHIFT.
+    pub step_flags: u32,
     pub episode: u32,
+    pub a: [f32; 2],
+    /// Reward of the last step.
+    pub reward: f32,
+    /// Distance to the target after the last step.
+    pub error: f32,
 }
 
-/// Field names and offsets of [`GpuEnvState`], for the layout test.
-pub fn gpu_env_state_offsets() -> Vec<(&'static str, usize)> {
+impl GpuEnvState {
+    pub fn step(&self) -> u32 {
+        self.step_flags & MAX_EPISODE_STEPS
+    }
+    pub fn flags(&self) -> u32 {
+        self.step_flags >> FLAG_SHIFT
+    }
+}
+
+/// (WGSL `EnvRow` member, its offset, the Rust fields it holds with their offsets and sizes),
+/// for the layout test.
+pub fn gpu_env_state_layout() -> Vec<(&'static str, usize, Vec<(&'static str, usize, usize)>)> {
     use std::mem::offset_of;
     vec![
-        ("p", offset_of!(GpuEnvState, p)),
-        ("v", offset_of!(GpuEnvState, v)),
-        ("a", offset_of!(GpuEnvState, a)),
-        ("p_d", offset_of!(GpuEnvState, target)),
-        ("step", offset_of!(GpuEnvState, step)),
-        ("episode", offset_of!(GpuEnvState, episode)),
+        ("pv", 0, vec![("p", offset_of!(GpuEnvState, p), 8), ("v", offset_of!(GpuEnvState, v), 8)]),
+        (
+            "tsk",
+            16,
+            vec![
+                ("target", offset_of!(GpuEnvState, target), 8),
+                ("step_flags", offset_of!(GpuEnvState, step_flags), 4),
+                ("episode", offset_of!(GpuEnvState, episode), 4),
+            ],
+        ),
+        (
+            "out",
+            32,
+            vec![
+                ("a", offset_of!(GpuEnvState, a), 8),
+                ("reward", offset_of!(GpuEnvState, reward), 4),
+                ("error", offset_of!(GpuEnvState, error), 4),
+            ],
+        ),
     ]
 }
 

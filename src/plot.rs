@@ -122,7 +122,7 @@ where
         .filter(|(_, runs)| runs.iter().all(|r| !r.eval_error.is_empty()))
         .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.eval_error).collect::<Vec<_>>())))
         .collect();
-    panel(&left, "Training reward (mean ± std over seeds)", "environment steps", "mean reward per step", &reward_bands, false, 1.0)?;
+    panel(&left, "Training reward (mean ± std over runs)", "environment steps", "mean reward per step", &reward_bands, false, 1.0)?;
     panel(&right, "Evaluation error during the episode", "time in episode (s)", "mean distance to target (mm)", &error_bands, true, 1e3)?;
     Ok(())
 }
@@ -189,7 +189,7 @@ where
                     poly.extend(b.iter().rev().map(|&(x, m, s)| (x, ((m - s) * y_scale).max(if log_y { y0 } else { f64::MIN }))));
                     chart.draw_series(std::iter::once(Polygon::new(poly, c.mix(0.18)))).map_err(err)?;
                 }
-                let label = if *nruns > 1 { format!("{name} ({nruns} seeds)") } else { name.clone() };
+                let label = if *nruns > 1 { format!("{name} ({nruns} runs)") } else { name.clone() };
                 chart
                     .draw_series(LineSeries::new(b.iter().map(|&(x, m, _)| (x, (m * y_scale).max(if log_y { y0 } else { f64::MIN }))), c.stroke_width(2)))
                     .map_err(err)?

@@ -65,6 +65,12 @@ fn is_finite_f32(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
 }
 
+// All four components finite: the largest magnitude's bits are below the infinity's.
+fn all_finite4(x: vec4f) -> bool {
+    let b = bitcast<vec4u>(x) & vec4u(0x7fffffffu);
+    return max(max(b.x, b.y), max(b.z, b.w)) < 0x7f800000u;
+}
+
 // One robot's state between steps (src/env/dynamics.rs `EnvState`; stored as step.wgsl `EnvRow`).
 struct EnvState {
     p: vec2f,
@@ -240,7 +246,7 @@ fn outside(p: vec2f) -> bool {
 // Inelastic walls: clamp the position into the box and zero the velocity component pointing
 // further out. A non-finite state is put back at the box centre at rest.
 fn apply_walls(p: vec2f, v: vec2f) -> PV {
-    if (!(is_finite_f32(p.x) && is_finite_f32(p.y) && is_finite_f32(v.x) && is_finite_f32(v.y))) {
+    if (!all_finite4(vec4f(p, v))) {
         return PV(prm.walls_centre, vec2f(0.0));
     }
     var q = p;

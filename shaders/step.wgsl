@@ -131,11 +131,11 @@ fn starts_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroup
     starts[i] = states[i].pv.xy;
 }
 
-// Benchmark actions, generated on the device: uniform in [-1, 1) from the hash chain.
+// Benchmark actions, generated on the device: one hash per step, 16 bits per component,
+// uniform on a grid of [-1, 1).
 fn bench_action(key: u32, step: u32) -> vec2f {
-    let h0 = pcg_hash(key ^ (0x80000000u | step));
-    let h1 = pcg_hash(h0);
-    return vec2f(unit_from_u32(h0), unit_from_u32(h1)) * 2.0 - 1.0;
+    let h = pcg_hash(key ^ (0x80000000u | step));
+    return vec2f(f32(h & 0xffffu), f32(h >> 16u)) * (1.0 / 32768.0) - 1.0;
 }
 
 // `prm.aux` steps per invocation with the state in registers, device-generated actions and

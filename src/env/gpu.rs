@@ -204,6 +204,44 @@ fn entry(binding: u32, resource: wgpu::BindingResource<'_>) -> wgpu::BindGroupEn
     wgpu::BindGroupEntry { binding, resource }
 }
 
+/// Output slices of a range of environments.
+struct OutRows<'a> {
+    obs: &'a mut [f32],
+    reward: &'a mut [f32],
+    error: &'a mut [f32],
+    flags: &'a mut [u32],
+    final_obs: &'a mut [f32],
+}
+
+/// Observations, rewards, errors and flags of the rows read back; the final observation of
+/// every environment whose episode ended. True if some episode ended.
+fn unpack_rows(st: &[GpuEnvState], out: OutRows<'_>, obs_mode: Observation, gp: &GpuParams) -> bool {
+    let mut any_done = false;
+    for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
+        row.copy_from_slice(&shader::observe(s, obs_mode, gp));
+        out.reward[i] = s.reward;
+        out.error[i] = s.error;
+        let flags = s.flags();
+        out.flags[i] = flags;
+        if flags & DONE != 0 {
+            out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(row);
+            any_done = true;
+        }
+    }
+    any_done
+}
+
+fn unpack_all(st: &[GpuEnvState], out: &mut StepOutput, obs_mode: Observation, gp: &GpuParams) -> bool {
+    let rows = OutRows {
+        obs: &mut out.obs,
+        reward: &mut out.reward,
+        error: &mut out.error,
+        flags: &mut out.flags,
+        final_obs: &mut out.final_obs,
+    };
+    unpack_rows(st, rows, obs_mode, gp)
+}
+
 /// Copy `src` bytes into the f32/u32 slice `dst` (same length in bytes).
 fn fill<T: bytemuck::Pod>(dst: &mut [T], src: &[u8]) {
     bytemuck::cast_slice_mut::<T, u8>(dst).copy_from_slice(src);
@@ -621,21 +659,7 @@ impl GpuEnv {
                 out.tension.resize(n * ACT_DIM, 0.0);
                 fill(&mut out.tension, &b[t..t + n * ACT_DIM * 4]);
             }
-            let mut any_done = false;
-            with_states(&b[..lay.states_end() as usize], |st| {
-                for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
-                    row.copy_from_slice(&shader::observe(s, obs_mode, &gp));
-                    out.reward[i] = s.reward;
-                    out.error[i] = s.error;
-                    let flags = s.flags();
-                    out.flags[i] = flags;
-                    if flags & DONE != 0 {
-                        out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(row);
-                        any_done = true;
-                    }
-                }
-            });
-            any_done
+            with_states(&b[..lay.states_end() as usize], |st| unpack_all(st, &mut out, obs_mode, &gp))
         });
         let res = res.and_then(|any_done| if any_done { self.auto_reset(&mut out) } else { Ok(()) });
         self.out = out;

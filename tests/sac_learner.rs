@@ -13,8 +13,17 @@ use rand_chacha::ChaCha8Rng;
 const O: usize = 4;
 const A: usize = 2;
 
+/// Small networks; on the CPU the losses run in blocks of 16 rows (the batches here are 16-64).
 fn small_cfg() -> SacConfig {
-    SacConfig { actor_hidden: vec![16, 16], critic_hidden: vec![16, 12], lr_actor: 1e-3, lr_critic: 1e-3, lr_alpha: 1e-3, ..Default::default() }
+    SacConfig {
+        actor_hidden: vec![16, 16],
+        critic_hidden: vec![16, 12],
+        lr_actor: 1e-3,
+        lr_critic: 1e-3,
+        lr_alpha: 1e-3,
+        cpu_chunk_rows: 16,
+        ..Default::default()
+    }
 }
 
 fn random_batch(rng: &mut ChaCha8Rng, b: usize) -> Batch {

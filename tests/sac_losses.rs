@@ -442,3 +442,38 @@ fn selected_and_dense_action_gradients_agree() {
         }
     }
 }
+
+#[test]
+fn losses_over_row_blocks_equal_the_whole_batch() {
+    use cspr::sac::losses::{actor_loss_chunked, critic_loss_chunked, critic_target_chunked};
+    for k in KERNELS {
+        let (actor_ref, q_ref, d) = problem(Activation::Relu, 31, true); // 19 rows
+        let (amlp, _) = build(std::slice::from_ref(&actor_ref), k);
+        let (cmlp, _) = build(&q_ref, k);
+        let (tmlp, _) = build(&q_ref, k);
+        let actor = Actor::from_mlp(amlp, d.act_dim, -3.0, 1.0).unwrap();
+        let critic = Critic::from_mlp(cmlp, d.obs_dim, d.act_dim).unwrap();
+        let target = Critic::from_mlp(tmlp, d.obs_dim, d.act_dim).unwrap();
+        let batch = d.batch();
+        let eps = tensor(&d.eps, &[d.rows(), d.act_dim]);
+        let y = critic_target(&actor, &target, &batch, &eps, 0.4, 0.95).unwrap();
+        let c = critic_loss(&critic, &batch, &y).unwrap();
+        let a = actor_loss(&actor, &critic, &batch.obs, &eps, 0.4).unwrap();
+        for chunk in [1, 7, 8, 19, 100] {
+            let yc = critic_target_chunked(&actor, &target, &batch, &eps, 0.4, 0.95, chunk).unwrap();
+            assert_eq!(vec1(&y), vec1(&yc), "rows are independent: identical targets");
+            let cc = critic_loss_chunked(&critic, &batch, &y, chunk).unwrap();
+            let ac = actor_loss_chunked(&actor, &critic, &batch.obs, &eps, 0.4, chunk).unwrap();
+            assert!((c.loss - cc.loss).abs() < 1e-5 * (1.0 + c.loss.abs()));
+            assert!((c.q_mean - cc.q_mean).abs() < 1e-5);
+            assert!((a.loss - ac.loss).abs() < 1e-5 * (1.0 + a.loss.abs()));
+            assert!((a.log_prob_mean - ac.log_prob_mean).abs() < 1e-5);
+            for (g, h) in [(&c.grads, &cc.grads), (&a.grads, &ac.grads)] {
+                let (x, y) = (grads_flat(g, g.weight[0].dims()[0]), grads_flat(h, h.weight[0].dims()[0]));
+                for (u, v) in x.iter().flatten().zip(y.iter().flatten()) {
+                    assert!((u - v).abs() < 1e-5 * (1.0 + u.abs()), "{k:?} chunk {chunk}: {u} vs {v}");
+                }
+            }
+        }
+    }
+}

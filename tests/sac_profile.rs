@@ -62,3 +62,28 @@ fn phases() {
     });
     println!("update flops {:.3} GFLOP", learner.update_flops(b) / 1e9);
 }
+
+/// Update time per block size (`cpu_chunk_rows`), on-CPU seconds:
+/// `RAYON_NUM_THREADS=1 cargo test --release --test sac_profile chunks -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn chunks() {
+    let b: usize = std::env::var("CSPR_PROFILE_BATCH").ok().and_then(|s| s.parse().ok()).unwrap_or(4096);
+    let dev = Device::Cpu;
+    for round in 0..2 {
+        for chunk in [0usize, 256, 512, 1024, 2048] {
+            let cfg = SacConfig { cpu_chunk_rows: chunk, ..Default::default() };
+            let (mut learner, mut rb) = bench_setup(b, &dev, &cfg).unwrap();
+            learner.update(&rb.sample(b).unwrap()).unwrap();
+            let n = (40_000 / b).clamp(10, 200);
+            let c0 = cspr::bench_sac::process_cpu_ns().unwrap_or(0);
+            let t0 = Instant::now();
+            for _ in 0..n {
+                learner.update(&rb.sample(b).unwrap()).unwrap();
+            }
+            let wall = t0.elapsed().as_secs_f64() / n as f64;
+            let cpu = (cspr::bench_sac::process_cpu_ns().unwrap_or(0) - c0) as f64 * 1e-9 / n as f64;
+            println!("round {round} batch {b} chunk {chunk:>5}: {:7.2} ms/update wall, {:7.2} ms on-CPU", wall * 1e3, cpu * 1e3);
+        }
+    }
+}

@@ -47,6 +47,9 @@ pub struct SacConfig {
     pub target_entropy: Option<f64>,
     /// Update the target critics every this many gradient steps.
     pub target_update_interval: usize,
+    /// On the CPU, run each loss over blocks of this many rows (accumulating the gradients) so
+    /// that activations stay in cache; the result is the same up to summation order.
+    pub cpu_chunk_rows: usize,
     /// Compute with stock candle ops only (the path non-CPU devices take), even on the CPU,
     /// instead of the fused CPU kernels. For testing that path; slower.
     pub generic_kernels: bool,
@@ -72,6 +75,7 @@ impl Default for SacConfig {
             alpha_init: 1.0,
             target_entropy: None,
             target_update_interval: 1,
+            cpu_chunk_rows: 512,
             generic_kernels: false,
         }
     }

@@ -243,9 +243,15 @@ impl Learner {
         let eps_pi = self.noise(&mut rng, b)?;
         let eps_next = self.noise(&mut rng, b)?;
 
+        // On the CPU the losses run over blocks of rows that stay in cache.
+        let chunk = match self.kernels {
+            Kernels::CpuFused if cfg.cpu_chunk_rows > 0 => cfg.cpu_chunk_rows,
+            _ => usize::MAX,
+        };
+
         // Critics.
-        let y = losses::critic_target(&self.actor, &self.critic_target, batch, &eps_next, alpha, cfg.gamma)?;
-        let c = losses::critic_loss(&self.critic, batch, &y)?;
+        let y = losses::critic_target_chunked(&self.actor, &self.critic_target, batch, &eps_next, alpha, cfg.gamma, chunk)?;
+        let c = losses::critic_loss_chunked(&self.critic, batch, &y, chunk)?;
         ensure!(c.loss.is_finite(), "critic loss is {} (update {})", c.loss, self.updates);
         let c_grads = c.grads.flat();
         ensure_finite(&c_grads, "the critic gradients", self.kernels)?;
@@ -254,7 +260,7 @@ impl Learner {
         critic.mlp.set_params(critic_step.params.clone())?;
 
         // Actor, against the updated critics.
-        let a = losses::actor_loss(&self.actor, &critic, &batch.obs, &eps_pi, alpha)?;
+        let a = losses::actor_loss_chunked(&self.actor, &critic, &batch.obs, &eps_pi, alpha, chunk)?;
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;

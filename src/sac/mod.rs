@@ -63,6 +63,25 @@ impl Batch {
         Ok(())
     }
 
+    /// Rows `start..start + len` (views, no copy).
+    pub fn rows(&self, start: usize, len: usize) -> anyhow::Result<Batch> {
+        Ok(Batch {
+            obs: self.obs.narrow(0, start, len)?,
+            action: self.action.narrow(0, start, len)?,
+            reward: self.reward.narrow(0, start, len)?,
+            next_obs: self.next_obs.narrow(0, start, len)?,
+            terminated: self.terminated.narrow(0, start, len)?,
+        })
+    }
+
+    /// The batch in consecutive blocks of at most `chunk_rows` rows, with their row ranges.
+    pub fn row_chunks(&self, chunk_rows: usize) -> anyhow::Result<Vec<(std::ops::Range<usize>, Batch)>> {
+        losses::row_ranges(self.len(), chunk_rows)
+            .into_iter()
+            .map(|r| Ok((r.clone(), self.rows(r.start, r.len())?)))
+            .collect()
+    }
+
     /// The five tensors, in field order.
     pub fn tensors(&self) -> [&Tensor; 5] {
         [&self.obs, &self.action, &self.reward, &self.next_obs, &self.terminated]

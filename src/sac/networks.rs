@@ -91,6 +91,28 @@ pub struct MlpGrads {
 }
 
 impl MlpGrads {
+    /// The element-wise sum of two gradients (e.g. of two blocks of rows).
+    pub fn add(self, other: &MlpGrads, k: Kernels) -> anyhow::Result<MlpGrads> {
+        let sum = |a: Vec<Tensor>, b: &[Tensor]| -> anyhow::Result<Vec<Tensor>> {
+            ensure!(a.len() == b.len(), "adding gradients of different networks");
+            a.into_iter()
+                .zip(b)
+                .map(|(x, y)| {
+                    ensure!(x.dims() == y.dims(), "adding gradients of shapes {:?} and {:?}", x.dims(), y.dims());
+                    match k {
+                        // The accumulator is ours alone (fresh from a backward pass): add in place.
+                        Kernels::CpuFused if x.is_contiguous() && y.is_contiguous() => {
+                            x.inplace_op2(y, &cpu::AddAssign)?;
+                            Ok(x)
+                        }
+                        _ => Ok((x + y)?),
+                    }
+                })
+                .collect()
+        };
+        Ok(MlpGrads { weight: sum(self.weight, &other.weight)?, bias: sum(self.bias, &other.bias)? })
+    }
+
     /// `[w0, b0, w1, b1, ...]`, the order of [`Mlp::params`].
     pub fn flat(&self) -> Vec<Tensor> {
         self.weight
@@ -1307,6 +1329,25 @@ pub(crate) mod cpu {
             let d = slice_mut(s1, l1, "act_backward_gathered grad")?;
             let x = slice(s2, l2, "act_backward_gathered activation")?;
             act_backward_gathered_slice(d, x, self.member, self.idx, xd[1], xd[2], self.act);
+            Ok(())
+        }
+    }
+
+    /// `t <- t + s`.
+    pub(crate) struct AddAssign;
+
+    impl InplaceOp2 for AddAssign {
+        fn name(&self) -> &'static str {
+            "add_assign"
+        }
+
+        fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+            if l1.dims() != l2.dims() {
+                bail!("add_assign: shapes {:?} and {:?}", l1.dims(), l2.dims());
+            }
+            let t = slice_mut(s1, l1, "add_assign target")?;
+            let s = slice(s2, l2, "add_assign source")?;
+            polyak_slice(t, s, 1.0, 1.0);
             Ok(())
         }
     }

@@ -5,7 +5,8 @@
 //! Per batch size: `updates_per_s`, `samples_per_s = updates_per_s * batch`, and `gflops`, the
 //! achieved rate of the update's matrix arithmetic (the flops of the matmuls one update runs,
 //! counted from the layer shapes, times the update rate), beside `matmul_gflops`, the rate of a
-//! plain candle matmul `[batch, 256] x [256, 256]` measured in the same run: the ceiling.
+//! plain candle matmul `[batch, 256] x [256, 256]` measured in the same run, interleaved with
+//! the updates: the ceiling.
 //! On Linux it adds `cpu_share` (on-CPU time over wall time: below `threads` when other
 //! processes compete for the cores) and the rates per on-CPU second.
 use std::io::Write;
@@ -113,24 +114,40 @@ fn time_per_call(target: Duration, min_reps: usize, device: &Device, mut f: impl
     Ok((t0.elapsed().as_secs_f64() / reps as f64, reps))
 }
 
-/// The ceiling: GFLOP/s of `[batch, 256] x [256, 256]` with candle, per wall second and per
-/// on-CPU second (if known).
-pub fn matmul_gflops(batch: usize, device: &Device) -> Result<(f64, Option<f64>)> {
-    let x = Tensor::randn(0f32, 1.0, (batch, 256), device)?;
-    let w = Tensor::randn(0f32, 1.0, (256, 256), device)?;
-    for _ in 0..3 {
-        x.matmul(&w)?;
-    }
-    device.synchronize()?;
-    let flops = 2.0 * (batch * 256 * 256) as f64;
-    let ((_, reps), wall, cpu) = timed(device, || {
-        time_per_call(Duration::from_millis(300), 5, device, || {
+/// The ceiling's operands: `x: [batch, 256]`, `w: [256, 256]`.
+struct Ceiling {
+    x: Tensor,
+    w: Tensor,
+    flops: f64,
+}
+
+impl Ceiling {
+    fn new(batch: usize, device: &Device) -> Result<Self> {
+        let x = Tensor::randn(0f32, 1.0, (batch, 256), device)?;
+        let w = Tensor::randn(0f32, 1.0, (256, 256), device)?;
+        for _ in 0..3 {
             x.matmul(&w)?;
-            Ok(())
-        })
-    })?;
-    let per = |s: f64| flops * reps as f64 / s / 1e9;
-    Ok((per(wall), cpu.map(per)))
+        }
+        device.synchronize()?;
+        Ok(Self { x, w, flops: 2.0 * (batch * 256 * 256) as f64 })
+    }
+
+    /// Runs the matmul for about `target`; returns (flops, wall s, on-CPU s).
+    fn run(&self, target: Duration, device: &Device) -> Result<(f64, f64, Option<f64>)> {
+        let ((_, reps), wall, cpu) = timed(device, || {
+            time_per_call(target, 3, device, || {
+                self.x.matmul(&self.w)?;
+                Ok(())
+            })
+        })?;
+        Ok((self.flops * reps as f64, wall, cpu))
+    }
+}
+
+/// The ceiling alone: GFLOP/s of `[batch, 256] x [256, 256]` with candle (wall, on-CPU).
+pub fn matmul_gflops(batch: usize, device: &Device) -> Result<(f64, Option<f64>)> {
+    let (f, wall, cpu) = Ceiling::new(batch, device)?.run(Duration::from_millis(300), device)?;
+    Ok((f / wall / 1e9, cpu.map(|c| f / c / 1e9)))
 }
 
 /// Runs the benchmark for each batch size and writes one line per size (JSON objects with
@@ -143,8 +160,19 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
     if !json {
         writeln!(
             out,
-            "{:>6} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9} {:>9}",
-            "device", "threads", "batch", "updates", "updates/s", "samples/s", "GFLOP/s", "matmul GFLOP/s", "fraction", "cpu share"
+            "{:>6} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9} {:>9} {:>14} {:>16}",
+            "device",
+            "threads",
+            "batch",
+            "updates",
+            "updates/s",
+            "samples/s",
+            "GFLOP/s",
+            "matmul GFLOP/s",
+            "fraction",
+            "cpu share",
+            "updates/cpu-s",
+            "matmul GF/cpu-s"
         )?;
     }
     for &b in batches {
@@ -155,17 +183,32 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
             learner.update(&rb.sample(b)?)?;
         }
         device.synchronize()?;
-        let ((), dt, cpu) = timed(device, || {
-            for _ in 0..updates {
-                let batch = rb.sample(b)?;
-                learner.update(&batch)?;
-            }
-            Ok(())
-        })?;
+        // The updates in up to 5 rounds, each followed by the ceiling matmul for a fifth of the
+        // round's time: both rates are averaged over the same stretch of machine conditions.
+        let ceil = Ceiling::new(b, device)?;
+        let rounds = updates.min(5);
+        let (mut dt, mut cpu, mut c_flops, mut c_wall, mut c_cpu) = (0.0, Some(0.0), 0.0, 0.0, Some(0.0));
+        let add = |acc: Option<f64>, x: Option<f64>| acc.zip(x).map(|(a, x)| a + x);
+        for r in 0..rounds {
+            let n = updates / rounds + usize::from(r < updates % rounds);
+            let ((), w, c) = timed(device, || {
+                for _ in 0..n {
+                    let batch = rb.sample(b)?;
+                    learner.update(&batch)?;
+                }
+                Ok(())
+            })?;
+            dt += w;
+            cpu = add(cpu, c);
+            let (f, w, c) = ceil.run(Duration::from_secs_f64((w / 5.0).clamp(0.05, 2.0)), device)?;
+            c_flops += f;
+            c_wall += w;
+            c_cpu = add(c_cpu, c);
+        }
         let ups = updates as f64 / dt;
         let flops = learner.update_flops(b);
         let gflops = flops * ups / 1e9;
-        let (ceiling, ceiling_cpu) = matmul_gflops(b, device)?;
+        let (ceiling, ceiling_cpu) = (c_flops / c_wall / 1e9, c_cpu.map(|c| c_flops / c / 1e9));
         let r = SacBenchResult {
             device: device_name(device).to_string(),
             threads,
@@ -186,7 +229,7 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
         } else {
             writeln!(
                 out,
-                "{:>6} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}% {:>9}",
+                "{:>6} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}% {:>9} {:>14} {:>16}",
                 r.device,
                 r.threads,
                 r.batch,
@@ -196,7 +239,9 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
                 r.gflops,
                 r.matmul_gflops,
                 100.0 * r.ceiling_fraction,
-                r.cpu_share.map(|c| format!("{c:.2}")).unwrap_or_else(|| "-".into())
+                r.cpu_share.map(|c| format!("{c:.2}")).unwrap_or_else(|| "-".into()),
+                r.updates_per_cpu_s.map(|c| format!("{c:.2}")).unwrap_or_else(|| "-".into()),
+                r.matmul_gflops_per_cpu_s.map(|c| format!("{c:.1}")).unwrap_or_else(|| "-".into())
             )?;
         }
         out.flush()?;

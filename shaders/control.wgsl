@@ -49,14 +49,16 @@ struct Ref {
     a: vec2f,
 }
 
-// Quintic (minimum-jerk) reference from `start` (at rest, t = 0) to `target` (at rest, t = T).
+// Quintic (minimum-jerk) reference from `start` (at rest, t = 0) to `p_d` (at rest, t = T).
+// A duration <= 0 (which a validated config never has) gives the target at rest, as in the
+// Rust, through selects: a branch on a uniform alone makes lavapipe recompile the shader at
+// every dispatch.
 fn quintic_reference(start: vec2f, p_d: vec2f, t: f32, duration: f32) -> Ref {
     let d = p_d - start;
-    if (!(duration > 0.0)) {
-        return Ref(p_d, vec2f(0.0), vec2f(0.0));
-    }
-    let j = min_jerk(t / duration);
-    return Ref(start + d * j.s, d * (j.ds / duration), d * (j.dds / (duration * duration)));
+    let ok = duration > 0.0;
+    let dur = select(1.0, duration, ok);
+    let j = min_jerk(select(2.0, t / dur, ok));
+    return Ref(select(p_d, start + d * j.s, ok), d * (j.ds / dur), d * (j.dds / (dur * dur)));
 }
 
 // The reference `control.reference` asks for at time `t` since the episode began.

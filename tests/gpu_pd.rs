@@ -106,3 +106,57 @@ fn cpu_backend_step_pd_is_the_control_rs_controller() {
         }
     }
 }
+
+/// lavapipe (Mesa 22) inlines a uniform that alone decides a branch and recompiles the shader at
+/// every dispatch (2 ms each, measured): every kernel a step uses must cost about what a reset
+/// does (median of 30 calls at N = 64; a recompiling kernel is 20-40x slower).
+#[test]
+fn no_kernel_is_recompiled_per_dispatch() {
+    let Some(ctx) = gpu_common::gpu_or_skip("gpu_pd per-dispatch cost") else { return };
+    let median = |f: &mut dyn FnMut()| {
+        f();
+        let mut t: Vec<f64> = (0..30)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                f();
+                t0.elapsed().as_secs_f64()
+            })
+            .collect();
+        t.sort_by(|a, b| a.total_cmp(b));
+        t[15]
+    };
+    let n = 64;
+    for (integrator, reference) in [(Integrator::Rk4, Reference::Quintic), (Integrator::Euler, Reference::Step)] {
+        let mut cfg = Config::default();
+        cfg.task.integrator = integrator;
+        cfg.task.episode_steps = 3; // auto-resets in the loop
+        cfg.control.reference = reference;
+        let mut g = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
+        let base = median(&mut || {
+            g.reset(1).expect("reset");
+        });
+        let a = vec![0.3f32; 2 * n];
+        let mut costs = vec![];
+        for record in [false, true] {
+            g.set_record_tension(record);
+            costs.push(("actions", record, median(&mut || {
+                g.step(Input::Actions(&a)).expect("step");
+            })));
+            costs.push(("tensions", record, median(&mut || {
+                g.step(Input::Tensions(&a)).expect("step");
+            })));
+            costs.push(("pd", record, median(&mut || {
+                g.step_pd(&cfg.control).expect("step_pd");
+            })));
+        }
+        costs.push(("kernel only", false, median(&mut || g.step_kernel_only(5, 5).expect("kernel"))));
+        for (what, record, t) in costs {
+            assert!(
+                t < 8.0 * base + 5e-4,
+                "{integrator:?}/{reference:?} {what} (record {record}): {:.0} us per call vs reset {:.0} us: recompiled per dispatch?",
+                t * 1e6,
+                base * 1e6
+            );
+        }
+    }
+}

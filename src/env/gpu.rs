@@ -561,24 +561,32 @@ impl GpuEnv {
         self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
-    /// Map `range` of `buf` for reading and wait for it.
-    fn map_read(&self, buf: &wgpu::Buffer, range: std::ops::Range<u64>) -> Result<()> {
-        self.map_wait(buf, range, wgpu::MapMode::Read)
-    }
-
-    /// Map `range` of `buf` and wait for it.
-    fn map_wait(&self, buf: &wgpu::Buffer, range: std::ops::Range<u64>, mode: wgpu::MapMode) -> Result<()> {
+    /// Map `range` of `buf` and wait for it, after submission `after` if given (the buffer is
+    /// idle otherwise). Waits for this env's own work only, not for other threads' sharing the
+    /// device.
+    fn map_wait(
+        &self,
+        buf: &wgpu::Buffer,
+        range: std::ops::Range<u64>,
+        mode: wgpu::MapMode,
+        after: Option<wgpu::SubmissionIndex>,
+    ) -> Result<()> {
         let state = Arc::new(AtomicU8::new(0));
         let s2 = state.clone();
         buf.slice(range).map_async(mode, move |r| {
             s2.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release);
         });
+        if let Some(idx) = after {
+            self.ctx.wait_for(idx)?;
+        }
         // Callbacks run in whichever thread polls: with envs sharing the device across threads,
         // another thread's poll may have taken this callback and not run it yet, so poll again
         // until it has.
         let t0 = std::time::Instant::now();
         loop {
-            self.ctx.wait()?;
+            if state.load(Ordering::Acquire) == 0 {
+                self.ctx.poll()?;
+            }
             match state.load(Ordering::Acquire) {
                 1 => return Ok(()),
                 2 => {
@@ -608,8 +616,8 @@ impl GpuEnv {
             }
             None => (&self.io_buf, range),
         };
-        self.ctx.queue.submit([enc.finish()]);
-        self.map_read(buf, map_range.clone())?;
+        let idx = self.ctx.queue.submit([enc.finish()]);
+        self.map_wait(buf, map_range.clone(), wgpu::MapMode::Read, Some(idx))?;
         let result = {
             let view = buf
                 .slice(map_range)
@@ -688,7 +696,7 @@ impl GpuEnv {
     fn write_inputs(&self, data: &[f32], enc: &mut wgpu::CommandEncoder) -> Result<()> {
         let size = INPUT_BYTES * self.n as u64;
         let buf = self.upload.as_ref().unwrap_or(&self.input_buf);
-        self.map_wait(buf, 0..size, wgpu::MapMode::Write)?;
+        self.map_wait(buf, 0..size, wgpu::MapMode::Write, None)?;
         {
             let mut view = buf
                 .slice(0..size)
@@ -762,6 +770,7 @@ impl GpuEnv {
         let full = steps / k;
         let rem = steps % k;
         let saved = self.gp.aux;
+        let mut last = None;
         for (count, per) in [(full, k), (u32::from(rem > 0), rem)] {
             if count == 0 {
                 continue;
@@ -771,11 +780,13 @@ impl GpuEnv {
             self.flush_params();
             let mut enc = self.encoder("cspr bench steps");
             self.encode(&mut enc, Kernel::Bench, self.n as u64, count)?;
-            self.ctx.queue.submit([enc.finish()]);
+            last = Some(self.ctx.queue.submit([enc.finish()]));
         }
         self.gp.aux = saved;
         self.params_dirty = true;
-        self.ctx.wait()?;
+        if let Some(idx) = last {
+            self.ctx.wait_for(idx)?;
+        }
         self.ctx.check_errors()
     }
 
@@ -785,8 +796,8 @@ impl GpuEnv {
         self.flush_params();
         let mut enc = self.encoder("cspr step dispatches");
         self.encode(&mut enc, Kernel::StepActions, self.n as u64, steps)?;
-        self.ctx.queue.submit([enc.finish()]);
-        self.ctx.wait()?;
+        let idx = self.ctx.queue.submit([enc.finish()]);
+        self.ctx.wait_for(idx)?;
         self.ctx.check_errors()
     }
 

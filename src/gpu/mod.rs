@@ -220,6 +220,22 @@ impl GpuContext {
             .with_context(|| format!("waiting for the device {}", self.adapter_name()))
     }
 
+    /// Wait until submission `idx` is done (not for later ones, e.g. other threads').
+    pub fn wait_for(&self, idx: wgpu::SubmissionIndex) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: Some(idx), timeout: None })
+            .map(|_| ())
+            .with_context(|| format!("waiting for the device {}", self.adapter_name()))
+    }
+
+    /// Run ready callbacks without blocking.
+    pub fn poll(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Poll)
+            .map(|_| ())
+            .with_context(|| format!("polling the device {}", self.adapter_name()))
+    }
+
     /// Run `f` inside a validation error scope; a validation error becomes an `Err` naming `what`.
     pub fn validated<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);

@@ -147,7 +147,13 @@ fn cable_units(p: vec2f) -> Units {
 
 // Forward dynamics (eq. 4-5): p'' = (1/m) M t + g, M = [e1 e2], as d_i (r_i t_i / m) + g.
 fn acceleration(p: vec2f, t: vec2f) -> vec2f {
-    let c = cables(p);
+    return acceleration_at(cables(p), t);
+}
+
+// `acceleration` with the cables of p already known (the `_at` functions below take them: the
+// cables of the state after a step are those its acceleration was computed with, and those
+// the next step starts from, so a loop of steps computes them once per step, not twice).
+fn acceleration_at(c: Cables, t: vec2f) -> vec2f {
     let tm = t * prm.inv_mass;
     return c.d1 * (c.r1 * tm.x) + c.d2 * (c.r2 * tm.y) + prm.gravity;
 }
@@ -206,15 +212,23 @@ fn tensions(action: vec2f, p: vec2f) -> vec2f {
 
 // The paper's Euler step (eq. 7-8): both updates use the old velocity and acceleration.
 fn euler_step(p: vec2f, v: vec2f, t: vec2f) -> PV {
-    let a = acceleration(p, t);
+    return euler_step_at(p, v, t, cables(p));
+}
+
+fn euler_step_at(p: vec2f, v: vec2f, t: vec2f, c: Cables) -> PV {
+    let a = acceleration_at(c, t);
     return PV(p + v * prm.dt + a * prm.half_dt_sq, v + a * prm.dt);
 }
 
 // Classic RK4 on the state (p, v), tension held constant over the step.
 fn rk4_step(p: vec2f, v: vec2f, t: vec2f) -> PV {
+    return rk4_step_at(p, v, t, cables(p));
+}
+
+fn rk4_step_at(p: vec2f, v: vec2f, t: vec2f, c: Cables) -> PV {
     let h = prm.dt;
     let hh = prm.half_dt;
-    let k1v = acceleration(p, t);
+    let k1v = acceleration_at(c, t);
     let k1p = v;
     let k2v = acceleration(p + k1p * hh, t);
     let k2p = v + k1v * hh;
@@ -229,10 +243,14 @@ fn rk4_step(p: vec2f, v: vec2f, t: vec2f) -> PV {
 }
 
 fn integrate(p: vec2f, v: vec2f, t: vec2f) -> PV {
+    return integrate_at(p, v, t, cables(p));
+}
+
+fn integrate_at(p: vec2f, v: vec2f, t: vec2f, c: Cables) -> PV {
     if (INTEGRATOR == 0u) {
-        return euler_step(p, v, t);
+        return euler_step_at(p, v, t, c);
     }
-    return rk4_step(p, v, t);
+    return rk4_step_at(p, v, t, c);
 }
 
 // Is p outside the wall box? (NaN counts as outside.)
@@ -303,7 +321,13 @@ fn sanitize_tension(t: f32) -> Sanitized {
 
 // integrate -> walls -> reward -> termination/truncation under tensions t. No reset here.
 fn advance(s: ptr<function, EnvState>, t: vec2f) -> StepResult {
-    let next = integrate((*s).p, (*s).v, t);
+    var c = cables((*s).p);
+    return advance_at(s, t, &c);
+}
+
+// `advance` from the cables `c` of the state; leaves in `c` those of the new state.
+fn advance_at(s: ptr<function, EnvState>, t: vec2f, c: ptr<function, Cables>) -> StepResult {
+    let next = integrate_at((*s).p, (*s).v, t, *c);
     var terminated = false;
     var pv = next;
     if (WORKSPACE == 0u) {
@@ -314,7 +338,8 @@ fn advance(s: ptr<function, EnvState>, t: vec2f) -> StepResult {
     }
     (*s).p = pv.p;
     (*s).v = pv.v;
-    (*s).a = acceleration(pv.p, t);
+    *c = cables(pv.p);
+    (*s).a = acceleration_at(*c, t);
     (*s).step = (*s).step + 1u;
     let error = length((*s).p_d - pv.p);
     var r = reward(error);
@@ -327,10 +352,16 @@ fn advance(s: ptr<function, EnvState>, t: vec2f) -> StepResult {
 
 // action -> tension -> integrate -> walls -> reward -> termination/truncation (Rust `step`).
 fn env_step(s: ptr<function, EnvState>, action: vec2f) -> StepResult {
+    var c = cables((*s).p);
+    return env_step_at(s, action, &c);
+}
+
+// `env_step` from the cables `c` of the state; leaves in `c` those of the new state.
+fn env_step_at(s: ptr<function, EnvState>, action: vec2f, c: ptr<function, Cables>) -> StepResult {
     let a0 = sanitize_action(action.x);
     let a1 = sanitize_action(action.y);
     let t = tensions(vec2f(a0.value, a1.value), (*s).p);
-    var r = advance(s, t);
+    var r = advance_at(s, t, c);
     r.invalid_action = a0.bad || a1.bad;
     return r;
 }

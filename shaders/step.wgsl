@@ -149,6 +149,7 @@ fn bench_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
     }
     let row = states[i];
     var s = unpack_state(row.pv, row.tsk, row.out.xy);
+    var c = cables(s.p);
     var key = episode_key(~prm.seed_lo, prm.seed_hi, i, s.episode);
     var total = 0.0;
     var flags = 0u;
@@ -165,7 +166,7 @@ fn bench_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
             if (k >= prm.aux || done) {
                 break;
             }
-            let r = env_step(&s, bench_action(key, s.step));
+            let r = env_step_at(&s, bench_action(key, s.step), &c);
             k = k + 1u;
             total = total + r.reward;
             flags = result_flags(r);
@@ -174,6 +175,7 @@ fn bench_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups
         }
         if (done) {
             s = reset_state(i, s.episode + 1u);
+            c = cables(s.p);
             key = episode_key(~prm.seed_lo, prm.seed_hi, i, s.episode);
         }
     }

@@ -48,7 +48,8 @@ pub struct SacConfig {
     /// Update the target critics every this many gradient steps.
     pub target_update_interval: usize,
     /// On the CPU, run each loss over blocks of this many rows (accumulating the gradients) so
-    /// that activations stay in cache; the result is the same up to summation order.
+    /// that activations stay in cache; the result is the same up to summation order. 0: the
+    /// whole batch at once. Other devices always take the whole batch.
     pub cpu_chunk_rows: usize,
     /// Compute with stock candle ops only (the path non-CPU devices take), even on the CPU,
     /// instead of the fused CPU kernels. For testing that path; slower.

@@ -13,9 +13,12 @@
 //! * only when some flag says an episode ended: the final observations are those rows, then
 //!   `reset_done_main` resets those environments and their new states are read back.
 //!
-//! On unified-memory adapters (cpu, integrated; `GpuContext::mappable_primary`) the io buffer is
-//! itself mappable and the kernel writes straight into the memory the host reads: no copy.
-//! Elsewhere one `copy_buffer_to_buffer` per step into a staging buffer.
+//! On unified-memory adapters (cpu, integrated; `GpuContext::mappable_primary`) the io and input
+//! buffers are themselves mappable: the host writes the inputs and reads the rows where the
+//! kernel reads and writes them, no copy. Elsewhere the inputs go through a mapped upload buffer
+//! and the rows through a staging buffer, one `copy_buffer_to_buffer` each way, in the step's
+//! single submission. Nothing is allocated per step (`queue.write_buffer` would allocate a
+//! staging buffer per call).
 use super::dynamics::{Params, V2};
 use super::rng;
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, ACT_DIM, FLAG_TERMINATED, FLAG_TRUNCATED, OBS_DIM};

@@ -10,6 +10,14 @@
 //!   auto-reset) over the states, without building any output.
 //!
 //! One JSON object per line with `--json`, else an aligned table.
+//!
+//! On Linux each rate also comes as `*_idle_est`: the rate this machine would give without
+//! other load, from the on-CPU time of each thread of the process (`/proc/self/task/*/schedstat`):
+//! the calling thread's time (host work, serial with the device's) plus the other threads' time
+//! (lavapipe's workers, or a GPU driver's) spread over the cores. Wall-clock rates on a shared
+//! machine fall with other processes' load; these do much less (given for runs of 0.1 s and more:
+//! the per-thread clocks advance at scheduler ticks). `loadavg` is the 1-minute load average when
+//! the row was measured.
 use crate::config::{Backend, Config, Integrator};
 use crate::env::dynamics::{self, EnvState, Params};
 use crate::env::gpu::{GpuEnv, GpuEnvOptions};
@@ -38,6 +46,12 @@ pub struct BenchRow {
     pub workgroup_size: Option<u32>,
     /// gpu: the kernel writes into host-mapped memory (no staging copy).
     pub mapped: Option<bool>,
+    /// `env_steps_per_s` without other load (see the module doc); Linux only.
+    pub env_steps_per_s_idle_est: Option<f64>,
+    /// `kernel_env_steps_per_s` without other load; Linux only.
+    pub kernel_env_steps_per_s_idle_est: Option<f64>,
+    /// 1-minute load average when measured (Linux).
+    pub loadavg: Option<f64>,
 }
 
 fn backend_name(b: Backend) -> &'static str {
@@ -67,6 +81,9 @@ impl BenchRow {
             "kernel_steps_per_dispatch": self.kernel_steps_per_dispatch,
             "workgroup_size": self.workgroup_size,
             "mapped": self.mapped,
+            "env_steps_per_s_idle_est": self.env_steps_per_s_idle_est,
+            "kernel_env_steps_per_s_idle_est": self.kernel_env_steps_per_s_idle_est,
+            "loadavg": self.loadavg,
         })
     }
 }
@@ -77,24 +94,81 @@ fn bench_actions(n: usize) -> Vec<f32> {
     (0..n * ACT_DIM).map(|_| r.random_range(-1.0f32..1.0)).collect()
 }
 
+/// On-CPU seconds of every thread of this process, by thread id (Linux).
+fn thread_cpu_seconds() -> Option<Vec<(String, f64)>> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc/self/task").ok()? {
+        let path = e.ok()?.path();
+        let tid = path.file_name()?.to_string_lossy().to_string();
+        let text = std::fs::read_to_string(path.join("schedstat")).ok()?;
+        let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+        out.push((tid, ns * 1e-9));
+    }
+    Some(out)
+}
+
+fn this_thread_id() -> Option<String> {
+    std::fs::read_link("/proc/thread-self").ok().and_then(|p| p.file_name().map(|f| f.to_string_lossy().to_string()))
+}
+
+/// Wall seconds of `f` and the idle-machine estimate of its duration (module doc).
+fn timed(f: impl FnOnce() -> Result<()>) -> Result<(f64, Option<f64>)> {
+    let before = thread_cpu_seconds();
+    let t0 = Instant::now();
+    f()?;
+    let wall = t0.elapsed().as_secs_f64();
+    let est = (|| {
+        let (before, after, me) = (before?, thread_cpu_seconds()?, this_thread_id()?);
+        let cores = std::thread::available_parallelism().map(|c| c.get()).unwrap_or(1) as f64;
+        let (mut mine, mut others) = (0.0, 0.0);
+        for (tid, t) in &after {
+            let t0 = before.iter().find(|(b, _)| b == tid).map(|(_, x)| *x).unwrap_or(0.0);
+            if *tid == me {
+                mine += t - t0;
+            } else {
+                others += t - t0;
+            }
+        }
+        let est = mine + others / cores;
+        // The per-thread clocks advance at scheduler ticks (a few ms): too coarse below this.
+        (est > 0.0 && wall >= MIN_EST_WALL_S).then_some(est)
+    })();
+    Ok((wall, est))
+}
+
+/// Shortest measurement with an idle estimate (seconds).
+const MIN_EST_WALL_S: f64 = 0.1;
+
+fn loadavg() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
+}
+
 /// Warm-up steps before timing (pipelines compiled, caches warm).
 fn warmup(steps: u32) -> u32 {
     (steps / 10).clamp(1, 10)
 }
 
-/// Time `steps` full steps of `env`.
-fn time_full(env: &mut dyn BatchedEnv, steps: u32) -> Result<f64> {
+/// Rates (wall, idle estimate) of `steps` steps of `n` environments taking (wall, est) seconds.
+fn rates(n: usize, steps: u32, (wall, est): (f64, Option<f64>)) -> (f64, Option<f64>) {
+    let work = n as f64 * steps as f64;
+    (work / wall, est.map(|e| work / e))
+}
+
+/// Time `steps` full steps of `env`: (wall rate, idle-estimate rate).
+fn time_full(env: &mut dyn BatchedEnv, steps: u32) -> Result<(f64, Option<f64>)> {
     let n = env.num_envs();
     let actions = bench_actions(n);
     env.reset(0)?;
     for _ in 0..warmup(steps) {
         env.step(Input::Actions(&actions))?;
     }
-    let t0 = Instant::now();
-    for _ in 0..steps {
-        env.step(Input::Actions(&actions))?;
-    }
-    Ok(n as f64 * steps as f64 / t0.elapsed().as_secs_f64())
+    let t = timed(|| {
+        for _ in 0..steps {
+            env.step(Input::Actions(&actions))?;
+        }
+        Ok(())
+    })?;
+    Ok(rates(n, steps, t))
 }
 
 /// The cpu kernel: the reference step loop without outputs (one thread).
@@ -110,7 +184,7 @@ pub fn cpu_step_loop(states: &mut [EnvState], actions: &[f32], seed: u64, prm: &
     total
 }
 
-fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> f64 {
+fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> Result<(f64, Option<f64>)> {
     let prm = Params::from_config(cfg);
     let mut states: Vec<EnvState> = (0..n as u32).map(|i| rng::reset_state(0, i, 0, &prm)).collect();
     let actions = bench_actions(n);
@@ -118,22 +192,23 @@ fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> f64 {
     for _ in 0..warmup(steps) {
         sink += cpu_step_loop(&mut states, &actions, 0, &prm);
     }
-    let t0 = Instant::now();
-    for _ in 0..steps {
-        sink += cpu_step_loop(&mut states, &actions, 0, &prm);
-    }
-    let rate = n as f64 * steps as f64 / t0.elapsed().as_secs_f64();
+    let t = timed(|| {
+        for _ in 0..steps {
+            sink += cpu_step_loop(&mut states, &actions, 0, &prm);
+        }
+        Ok(())
+    })?;
     std::hint::black_box(sink);
-    rate
+    Ok(rates(n, steps, t))
 }
 
-/// Time the gpu kernel alone: `steps` steps, `per_dispatch` per invocation.
-pub fn time_gpu_kernel(env: &mut GpuEnv, steps: u32, per_dispatch: u32) -> Result<f64> {
+/// Time the gpu kernel alone: `steps` steps, `per_dispatch` per invocation: (wall rate,
+/// idle-estimate rate).
+pub fn time_gpu_kernel(env: &mut GpuEnv, steps: u32, per_dispatch: u32) -> Result<(f64, Option<f64>)> {
     env.reset(0)?;
     env.step_kernel_only(warmup(steps).min(per_dispatch.max(1)), per_dispatch)?;
-    let t0 = Instant::now();
-    env.step_kernel_only(steps, per_dispatch)?;
-    Ok(env.num_envs() as f64 * steps as f64 / t0.elapsed().as_secs_f64())
+    let t = timed(|| env.step_kernel_only(steps, per_dispatch))?;
+    Ok(rates(env.num_envs(), steps, t))
 }
 
 /// Measure one row.
@@ -145,18 +220,21 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
         Backend::Cpu => {
             let mut env = CpuEnv::new(&cfg, envs)?;
             let full = time_full(&mut env, steps)?;
-            let kernel = time_cpu_kernel(&cfg, envs, steps);
+            let kernel = time_cpu_kernel(&cfg, envs, steps)?;
             Ok(BenchRow {
                 backend,
                 adapter: "cpu (f64 reference, 1 thread)".into(),
                 integrator,
                 envs,
                 steps,
-                env_steps_per_s: full,
-                kernel_env_steps_per_s: Some(kernel),
+                env_steps_per_s: full.0,
+                kernel_env_steps_per_s: Some(kernel.0),
                 kernel_steps_per_dispatch: None,
                 workgroup_size: None,
                 mapped: None,
+                env_steps_per_s_idle_est: full.1,
+                kernel_env_steps_per_s_idle_est: kernel.1,
+                loadavg: loadavg(),
             })
         }
         Backend::Gpu => {
@@ -171,11 +249,14 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
                 integrator,
                 envs,
                 steps,
-                env_steps_per_s: full,
-                kernel_env_steps_per_s: Some(kernel),
+                env_steps_per_s: full.0,
+                kernel_env_steps_per_s: Some(kernel.0),
                 kernel_steps_per_dispatch: Some(per),
                 workgroup_size: Some(env.workgroup_size()),
                 mapped: Some(env.is_mapped_path()),
+                env_steps_per_s_idle_est: full.1,
+                kernel_env_steps_per_s_idle_est: kernel.1,
+                loadavg: loadavg(),
             })
         }
     }
@@ -194,8 +275,8 @@ pub fn bench_env(
     if !json {
         writeln!(
             out,
-            "{:<8} {:<6} {:>9} {:>7} {:>16} {:>16}  adapter",
-            "backend", "integ", "envs", "steps", "env_steps/s", "kernel_steps/s"
+            "{:<8} {:<6} {:>9} {:>7} {:>13} {:>13} {:>13} {:>13} {:>5}  adapter",
+            "backend", "integ", "envs", "steps", "env_steps/s", "kernel/s", "env idle est", "kernel idle", "load"
         )?;
     }
     for &backend in backends {
@@ -207,16 +288,19 @@ pub fn bench_env(
                 if json {
                     writeln!(out, "{}", row.to_json())?;
                 } else {
-                    let k = row.kernel_env_steps_per_s.map(|k| format!("{k:.3e}")).unwrap_or_else(|| "-".into());
+                    let f = |x: Option<f64>| x.map(|k| format!("{k:.3e}")).unwrap_or_else(|| "-".into());
                     writeln!(
                         out,
-                        "{:<8} {:<6} {:>9} {:>7} {:>16.3e} {:>16}  {}",
+                        "{:<8} {:<6} {:>9} {:>7} {:>13.3e} {:>13} {:>13} {:>13} {:>5}  {}",
                         backend_name(backend),
                         integrator_name(integrator),
                         n,
                         steps,
                         row.env_steps_per_s,
-                        k,
+                        f(row.kernel_env_steps_per_s),
+                        f(row.env_steps_per_s_idle_est),
+                        f(row.kernel_env_steps_per_s_idle_est),
+                        row.loadavg.map(|l| format!("{l:.2}")).unwrap_or_else(|| "-".into()),
                         row.adapter
                     )?;
                 }

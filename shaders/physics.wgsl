@@ -173,7 +173,11 @@ fn tension_from_action(a: f32) -> f32 {
 
 // Tensions holding the mass at rest at p: solve M t = -m g. ok = false where M is singular.
 fn static_tensions(p: vec2f) -> MaybeTensions {
-    let u = cable_units(p);
+    return static_tensions_at(cables(p));
+}
+
+fn static_tensions_at(c: Cables) -> MaybeTensions {
+    let u = Units(c.d1 * c.r1, c.d2 * c.r2);
     let det = u.e1.x * u.e2.y - u.e2.x * u.e1.y;
     if (abs(det) < 1e-12) {
         return MaybeTensions(vec2f(0.0), false);
@@ -193,7 +197,11 @@ fn holdable(p: vec2f, margin: f32) -> bool {
 
 // Gravity-compensating tensions at p, limited to [0, t_hi] (the residual action's base).
 fn compensating_tensions(p: vec2f) -> vec2f {
-    let s = static_tensions(p);
+    return compensating_tensions_at(cables(p));
+}
+
+fn compensating_tensions_at(c: Cables) -> vec2f {
+    let s = static_tensions_at(c);
     if (!s.ok) {
         return vec2f(prm.t_hi);
     }
@@ -202,10 +210,14 @@ fn compensating_tensions(p: vec2f) -> vec2f {
 
 // Tensions (N) for a sanitized normalized action at position p, per `task.action`.
 fn tensions(action: vec2f, p: vec2f) -> vec2f {
+    return tensions_at(action, cables(p));
+}
+
+fn tensions_at(action: vec2f, c: Cables) -> vec2f {
     if (ACTION_MODE == 0u) {
         return vec2f(tension_from_action(action.x), tension_from_action(action.y));
     }
-    let base = compensating_tensions(p);
+    let base = compensating_tensions_at(c);
     let s = prm.residual_scale * prm.t_scale;
     return clamp(base + s * action, vec2f(0.0), vec2f(prm.t_hi));
 }
@@ -360,7 +372,7 @@ fn env_step(s: ptr<function, EnvState>, action: vec2f) -> StepResult {
 fn env_step_at(s: ptr<function, EnvState>, action: vec2f, c: ptr<function, Cables>) -> StepResult {
     let a0 = sanitize_action(action.x);
     let a1 = sanitize_action(action.y);
-    let t = tensions(vec2f(a0.value, a1.value), (*s).p);
+    let t = tensions_at(vec2f(a0.value, a1.value), *c);
     var r = advance_at(s, t, c);
     r.invalid_action = a0.bad || a1.bad;
     return r;

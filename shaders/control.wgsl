@@ -102,7 +102,8 @@ fn solve_2x2(e: Units, f: vec2f) -> MaybeTensions {
     if (!(abs(det) > SINGULAR_DET * scale)) {
         return MaybeTensions(vec2f(0.0), false);
     }
-    return MaybeTensions(vec2f((f.x * e.e2.y - e.e2.x * f.y) / det, (e.e1.x * f.y - f.x * e.e1.y) / det), true);
+    let inv_det = 1.0 / det;
+    return MaybeTensions(vec2f((f.x * e.e2.y - e.e2.x * f.y) * inv_det, (e.e1.x * f.y - f.x * e.e1.y) * inv_det), true);
 }
 
 // The exact solution of min |M t - f|^2 subject to 0 <= t_i <= t_hi: the interior solution if

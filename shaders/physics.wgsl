@@ -183,8 +183,9 @@ fn static_tensions_at(c: Cables) -> MaybeTensions {
         return MaybeTensions(vec2f(0.0), false);
     }
     let f = -prm.mass * prm.gravity;
-    let t1 = (f.x * u.e2.y - u.e2.x * f.y) / det;
-    let t2 = (u.e1.x * f.y - f.x * u.e1.y) / det;
+    let inv_det = 1.0 / det;
+    let t1 = (f.x * u.e2.y - u.e2.x * f.y) * inv_det;
+    let t2 = (u.e1.x * f.y - f.x * u.e1.y) * inv_det;
     return MaybeTensions(vec2f(t1, t2), true);
 }
 

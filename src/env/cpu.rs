@@ -24,14 +24,7 @@ impl CpuEnv {
             prm,
             seed: 0,
             states: Vec::with_capacity(num_envs),
-            out: StepOutput {
-                obs: vec![0.0; num_envs * OBS_DIM],
-                reward: vec![0.0; num_envs],
-                flags: vec![0; num_envs],
-                error: vec![0.0; num_envs],
-                tension: Vec::new(),
-                final_obs: vec![0.0; num_envs * OBS_DIM],
-            },
+            out: StepOutput::zeroed(num_envs),
             record_tension: false,
         };
         env.states = (0..num_envs as u32).map(|i| rng::reset_state(0, i, 0, &prm)).collect();

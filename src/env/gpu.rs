@@ -442,14 +442,7 @@ impl GpuEnv {
                 source: wgpu::ShaderSource::Wgsl(source.into()),
             })
         })?;
-        let out = StepOutput {
-            obs: vec![0.0; num_envs * OBS_DIM],
-            reward: vec![0.0; num_envs],
-            flags: vec![0; num_envs],
-            error: vec![0.0; num_envs],
-            tension: Vec::new(),
-            final_obs: vec![0.0; num_envs * OBS_DIM],
-        };
+        let out = StepOutput::zeroed(num_envs);
         let mut env = Self {
             ctx,
             prm,

@@ -40,6 +40,18 @@ pub struct StepOutput {
 }
 
 impl StepOutput {
+    /// Zeroed outputs for `n` environments (tensions empty until recording is on).
+    pub fn zeroed(n: usize) -> Self {
+        Self {
+            obs: vec![0.0; n * OBS_DIM],
+            reward: vec![0.0; n],
+            flags: vec![0; n],
+            error: vec![0.0; n],
+            tension: Vec::new(),
+            final_obs: vec![0.0; n * OBS_DIM],
+        }
+    }
+
     pub fn done(&self, i: usize) -> bool {
         self.flags[i] & (FLAG_TERMINATED | FLAG_TRUNCATED) != 0
     }

@@ -65,6 +65,8 @@ fn fig6_configs_differ_only_in_the_integrator() {
     assert_eq!(e.task.dt, 0.01);
     assert_eq!(e.task.reward, Reward::R3);
     assert_eq!(e.train.total_env_steps, 100_000);
+    // Eq. 18: the episode lasts tau = 20 s whatever the step, n = tau / dt.
+    assert_eq!(e.task.episode_steps as f64 * e.task.dt, 20.0);
     r.task.integrator = Integrator::Euler;
     assert_eq!(e, r);
 }

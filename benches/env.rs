@@ -10,7 +10,7 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use cspr::bench_env::cpu_step_loop;
+use cspr::bench::env::{bench_gpu_env, cpu_step_loop, step_kernel_only};
 use cspr::config::{Config, Integrator};
 use cspr::env::dynamics::{EnvState, Params};
 use cspr::env::gpu::{GpuEnv, GpuEnvOptions};
@@ -77,9 +77,9 @@ fn env_kernel(c: &mut Criterion) {
                 b.iter(|| (0..KERNEL_STEPS).map(|_| cpu_step_loop(&mut states, &a, 0, &prm)).sum::<f64>())
             });
             if let Some(ctx) = &gpu {
-                let mut env = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
+                let mut env = bench_gpu_env(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
                 g.bench_with_input(BenchmarkId::new(format!("gpu-{}", name(integrator)), n), &n, |b, _| {
-                    b.iter(|| env.step_kernel_only(KERNEL_STEPS, KERNEL_STEPS).expect("kernel"))
+                    b.iter(|| step_kernel_only(&mut env, KERNEL_STEPS, KERNEL_STEPS).expect("kernel"))
                 });
             }
         }

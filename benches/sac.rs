@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use cspr::bench_sac::bench_setup;
+use cspr::bench::sac::bench_setup;
 use cspr::sac::SacConfig;
 
 fn sac_update(c: &mut Criterion) {

@@ -13,7 +13,7 @@ override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate
 override OBSERVATION: u32 = 0u;  // 0 paper, 1 relative
 override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual
 
-// The constants of one robot and task (src/gpu/shader.rs `GpuParams`, same layout: a test
+// The constants of one robot and task (src/env/gpu/layout.rs `GpuParams`, same layout: a test
 // checks every offset). Derived values (inv_mass, half_dt, ...) are computed once in f64.
 struct Params {
     anchor1: vec2f,

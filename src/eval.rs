@@ -227,5 +227,30 @@ pub fn write_per_step_csv(report: &EvalReport, path: &std::path::Path) -> Result
     for (k, e) in report.per_step_mean_error.iter().enumerate() {
         text.push_str(&format!("{},{:.6},{:.9}\n", k + 1, (k + 1) as f64 * report.dt, e));
     }
-    crate::checkpoint::write_atomic(path, text.as_bytes())
+    crate::io::write_atomic(path, text.as_bytes())
+}
+
+/// The report as `cspr eval` prints it.
+pub fn format_report(report: &EvalReport) -> String {
+    let a = &report.all;
+    let h = &report.holdable;
+    let mut s = format!("{} on {} pairs ({}):\n", report.driver, a.episodes, report.backend);
+    s += &format!("  mean error over the episode  {:8.3} mm\n", a.mean_error * 1e3);
+    s += &format!("  final error mean (median)    {:8.3} mm ({:.3})\n", a.final_error * 1e3, a.final_error_median * 1e3);
+    s += &format!("  success (< {:.0} mm)            {:7.1} %\n", report.success_threshold * 1e3, a.success_rate * 100.0);
+    s += &format!(
+        "  holdable targets: {} (final {:.3} mm, success {:.1} %, mean error {:.3} mm); not holdable: {}\n",
+        h.episodes,
+        h.final_error * 1e3,
+        h.success_rate * 100.0,
+        h.mean_error * 1e3,
+        report.unholdable_count
+    );
+    s += &format!(
+        "  settle time {:?} s, peak tension {:.2} N, at a limit {:.1} % of steps\n",
+        a.settle_time_s.map(|s| (s * 1000.0).round() / 1000.0),
+        a.peak_tension,
+        a.at_limit_fraction * 100.0
+    );
+    s
 }

@@ -1,19 +1,22 @@
 //! cspr: Soft Actor-Critic for a cable-suspended parallel robot, with thousands of environments
 //! stepped in lockstep by WGSL compute shaders (wgpu) and the learner in candle.
 //!
-//! Layout (see ARCHITECTURE.md): `config` holds every parameter; `env` the physics (CPU reference
-//! and the batched backends); `gpu` the wgpu context; `sac` + `replay` the learner; `trainer`,
-//! `eval`, `control`, `plot`, `bench` the orchestration the CLI (`main.rs`) calls.
-pub mod bench_env;
-pub mod bench_sac;
+//! Layers, each using only those below it (ARCHITECTURE.md): `config`; `io`; `gpu` (the wgpu
+//! context); `env` (physics, then the batched backends); `sac` + `replay` (the learner);
+//! `device`, `policy`, `eval`, `rollout`, `trainer`, `metrics`, `plot` (orchestration);
+//! `bench`; `cli` (the command line).
+pub mod bench;
+pub mod cli;
 pub mod config;
-pub mod control;
+pub mod device;
 pub mod env;
-pub mod gpu;
-pub mod replay;
-pub mod sac;
-pub mod checkpoint;
 pub mod eval;
+pub mod gpu;
+pub mod io;
 pub mod metrics;
 pub mod plot;
+pub mod policy;
+pub mod replay;
+pub mod rollout;
+pub mod sac;
 pub mod trainer;

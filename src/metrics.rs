@@ -59,7 +59,7 @@ impl MetricsLog {
                 w.serialize(r)?;
             }
             let bytes = w.into_inner().context("metrics buffer")?;
-            crate::checkpoint::write_atomic(path, &bytes)?;
+            crate::io::write_atomic(path, &bytes)?;
         }
         let header = std::fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
         let file = OpenOptions::new()

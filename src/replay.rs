@@ -20,7 +20,7 @@ use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::sac::tensorfile::{get_rng, put_rng, TensorFile, TensorFileWriter};
+use crate::io::tensorfile::{get_rng, put_rng, TensorFile, TensorFileWriter};
 use crate::sac::Batch;
 
 /// Where the ring lives.

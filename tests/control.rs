@@ -2,7 +2,7 @@
 //! tension allocation (against brute force and the KKT conditions), the holdable/unholdable split
 //! evaluation reports, and closed-loop convergence on the CPU reference physics.
 use cspr::config::{Config, ControlConfig, Reference};
-use cspr::control::*;
+use cspr::env::control::*;
 use cspr::env::dynamics::{self, cable_units, holdable, static_tensions, Params, V2};
 use cspr::env::{rng, BatchedEnv, CpuEnv, Input};
 use rand::{Rng, SeedableRng};

@@ -1,15 +1,16 @@
-//! The benchmark's kernel-only path (`GpuEnv::step_kernel_only`: many steps per invocation,
+//! The benchmark's kernel-only path (`bench::env::step_kernel_only`: many steps per invocation,
 //! actions generated on the device, state in registers) runs the same physics as the per-step
 //! path: replaying its device-generated actions through `BatchedEnv::step` gives the same states,
 //! auto-resets included, bit for bit.
 mod gpu_common;
 
+use cspr::bench::env::{bench_gpu_env, step_kernel_only};
 use cspr::config::{Config, Integrator};
 use cspr::env::gpu::GpuEnvOptions;
 use cspr::env::rng::pcg_hash;
 use cspr::env::{BatchedEnv, GpuEnv, Input};
 
-/// step.wgsl `bench_action` for env i, episode e, step k under `seed`.
+/// bench.wgsl `bench_action` for env i, episode e, step k under `seed`.
 fn bench_action(seed: u64, i: u32, episode: u32, step: u32) -> [f32; 2] {
     let mut h = pcg_hash(!(seed as u32) ^ 0x9E37_79B9);
     h = pcg_hash(h ^ (seed >> 32) as u32);
@@ -28,12 +29,12 @@ fn kernel_only_equals_stepping() {
         cfg.task.episode_steps = 50;
         let n = 500;
         let seed = 0x1234_5678_9abc_def0;
-        let mut k_env = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("env");
+        let mut k_env = bench_gpu_env(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("env");
         let mut s_env = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("env");
         k_env.reset(seed).expect("reset");
         s_env.reset(seed).expect("reset");
         // 130 steps as 4 dispatches of 30 and one of 10, across two auto-resets.
-        k_env.step_kernel_only(130, 30).expect("kernel only");
+        step_kernel_only(&mut k_env, 130, 30).expect("kernel only");
         for _ in 0..130 {
             let st = s_env.read_states().expect("states");
             let a: Vec<f32> = st.iter().enumerate().flat_map(|(i, s)| bench_action(seed, i as u32, s.episode, s.step())).collect();

@@ -50,7 +50,7 @@ fn two_dimensional_dispatch_covers_every_environment() {
     let max = ctx.device.limits().max_compute_workgroups_per_dimension;
     assert!(dispatch_size(n as u64, 1, max).map(|(_, y)| y > 1).unwrap_or(false) || max as usize >= n);
     let mut flat = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("wg 64");
-    let mut tall = GpuEnv::with_context(ctx, &cfg, n, GpuEnvOptions { workgroup_size: 1 }).expect("wg 1");
+    let mut tall = GpuEnv::with_context(ctx, &cfg, n, GpuEnvOptions { workgroup_size: 1, ..Default::default() }).expect("wg 1");
     assert_eq!(flat.reset(9).expect("reset"), tall.reset(9).expect("reset"));
     let mut r = ChaCha8Rng::seed_from_u64(8);
     for _ in 0..5 {

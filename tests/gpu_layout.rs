@@ -2,12 +2,22 @@
 //! parses and validates (naga, as wgpu does), the uniform `Params` and the storage `EnvState`
 //! have exactly the Rust layouts, the WGSL files carry the functions of their Rust twins name for
 //! name, and the buffer-size planning refuses what an adapter cannot serve.
+use cspr::bench::env::BENCH_WGSL;
 use cspr::env::gpu::{dispatch_size, max_envs_for_limits};
-use cspr::gpu::shader::{self, GpuEnvState, GpuParams};
+use cspr::env::gpu::{layout as shader, program, GpuEnvState, GpuParams};
 use wgpu::naga;
 
+/// The production program, or with the bench and test kernels appended.
+fn source(with_bench: bool) -> String {
+    program::shader_source(with_bench.then_some(BENCH_WGSL))
+}
+
 fn module() -> naga::Module {
-    let src = shader::shader_source();
+    module_of(&source(false))
+}
+
+fn module_of(src: &str) -> naga::Module {
+    let src = src.to_string();
     match naga::front::wgsl::parse_str(&src) {
         Ok(m) => m,
         Err(e) => panic!("shader does not parse:\n{}", e.emit_to_string(&src)),
@@ -16,20 +26,27 @@ fn module() -> naga::Module {
 
 #[test]
 fn shader_parses_and_validates() {
-    let m = module();
-    let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
-    if let Err(e) = v.validate(&m) {
-        panic!("shader does not validate:\n{}", e.emit_to_string(&shader::shader_source()));
-    }
-    let entries: Vec<&str> = m.entry_points.iter().map(|e| e.name.as_str()).collect();
-    for want in [shader::ENTRY_STEP, shader::ENTRY_RESET_DONE, shader::ENTRY_RESET, shader::ENTRY_STARTS, shader::ENTRY_BENCH, shader::ENTRY_RNG] {
-        assert!(entries.contains(&want), "entry point {want} missing: {entries:?}");
-    }
-    let overrides: Vec<String> = m.overrides.iter().filter_map(|(_, o)| o.name.clone()).collect();
-    let prm = cspr::env::Params::from_config(&cspr::config::Config::default());
-    let spec = shader::Specialisation { workgroup_size: 64, input_mode: 0, record_tension: false, reference: 0 };
-    for (name, _) in shader::override_constants(&prm, spec) {
-        assert!(overrides.iter().any(|o| o == name), "override {name} not declared in WGSL: {overrides:?}");
+    for with_bench in [false, true] {
+        let src = source(with_bench);
+        let m = module_of(&src);
+        let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
+        if let Err(e) = v.validate(&m) {
+            panic!("shader (bench kernels: {with_bench}) does not validate:\n{}", e.emit_to_string(&src));
+        }
+        let entries: Vec<&str> = m.entry_points.iter().map(|e| e.name.as_str()).collect();
+        for want in [program::ENTRY_STEP, program::ENTRY_RESET_DONE, program::ENTRY_RESET, program::ENTRY_STARTS] {
+            assert!(entries.contains(&want), "entry point {want} missing: {entries:?}");
+        }
+        // The bench and test kernels exist only where they were asked for.
+        for extra in ["bench_main", "rng_main"] {
+            assert_eq!(entries.contains(&extra), with_bench, "entry point {extra} (bench kernels: {with_bench}): {entries:?}");
+        }
+        let overrides: Vec<String> = m.overrides.iter().filter_map(|(_, o)| o.name.clone()).collect();
+        let prm = cspr::env::Params::from_config(&cspr::config::Config::default());
+        let spec = program::Specialisation { workgroup_size: 64, input_mode: 0, record_tension: false, reference: 0 };
+        for (name, _) in program::override_constants(&prm, spec) {
+            assert!(overrides.iter().any(|o| o == name), "override {name} not declared in WGSL: {overrides:?}");
+        }
     }
 }
 
@@ -109,14 +126,14 @@ fn wgsl_mirrors_the_rust_functions_name_for_name() {
     let files = [
         ("src/env/dynamics.rs", include_str!("../src/env/dynamics.rs")),
         ("src/env/rng.rs", include_str!("../src/env/rng.rs")),
-        ("src/control.rs", include_str!("../src/control.rs")),
+        ("src/env/control.rs", include_str!("../src/env/control.rs")),
     ];
     let mut missing = Vec::new();
     for (file, src) in files {
         for f in rust_fns(src) {
             // `step` is a WGSL builtin: the kernel's twin of dynamics::step is `env_step`.
             let wgsl_name = if f == "step" { "env_step".to_string() } else { f.clone() };
-            if host_only.contains(&f.as_str()) || (file == "src/control.rs" && f == "tensions") {
+            if host_only.contains(&f.as_str()) || (file == "src/env/control.rs" && f == "tensions") {
                 continue;
             }
             if !have.contains(&wgsl_name) {

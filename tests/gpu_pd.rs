@@ -11,7 +11,7 @@
 mod gpu_common;
 
 use cspr::config::{Config, Integrator, Reference};
-use cspr::control::PdController;
+use cspr::env::control::PdController;
 use cspr::env::gpu::GpuEnvOptions;
 use cspr::env::{BatchedEnv, CpuEnv, GpuEnv, Input, OBS_DIM};
 
@@ -131,7 +131,7 @@ fn no_kernel_is_recompiled_per_dispatch() {
         cfg.task.integrator = integrator;
         cfg.task.episode_steps = 3; // auto-resets in the loop
         cfg.control.reference = reference;
-        let mut g = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
+        let mut g = cspr::bench::env::bench_gpu_env(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
         let base = median(&mut || {
             g.reset(1).expect("reset");
         });
@@ -149,7 +149,7 @@ fn no_kernel_is_recompiled_per_dispatch() {
                 g.step_pd(&cfg.control).expect("step_pd");
             })));
         }
-        costs.push(("kernel only", false, median(&mut || g.step_kernel_only(5, 5).expect("kernel"))));
+        costs.push(("kernel only", false, median(&mut || cspr::bench::env::step_kernel_only(&mut g, 5, 5).expect("kernel"))));
         for (what, record, t) in costs {
             assert!(
                 t < 8.0 * base + 5e-4,

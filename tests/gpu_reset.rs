@@ -4,6 +4,7 @@
 //! counter; `reset_to` is exact; statistics over 65536 environments agree.
 mod gpu_common;
 
+use cspr::bench::env::{bench_gpu_env, rng_draws};
 use cspr::config::Config;
 use cspr::env::gpu::GpuEnvOptions;
 use cspr::env::rng::draw_u32;
@@ -18,12 +19,12 @@ const TOL_BOX: f32 = 2.5e-7;
 fn rng_draws_are_bit_exact() {
     let Some(ctx) = gpu_common::gpu_or_skip("gpu_reset rng draws") else { return };
     let n = 4000;
-    let mut g = GpuEnv::with_context(ctx, &Config::default(), n, GpuEnvOptions::default()).expect("gpu env");
+    let mut g = bench_gpu_env(ctx, &Config::default(), n, GpuEnvOptions::default()).expect("gpu env");
     let seeds = [0u64, 1, 12345, 0xDEAD_BEEF_CAFE_BABE, u64::MAX, 1 << 32];
     let episodes = [0u32, 1, 7, 65535, u32::MAX];
     for &seed in &seeds {
         for &episode in &episodes {
-            let got = g.rng_draws(seed, episode).expect("rng draws");
+            let got = rng_draws(&mut g, seed, episode).expect("rng draws");
             assert_eq!(got.len(), 4 * n);
             for (j, &d) in got.iter().enumerate() {
                 let (env, k) = ((j / 4) as u32, (j % 4) as u32);

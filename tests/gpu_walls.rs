@@ -14,7 +14,7 @@ mod gpu_common;
 use cspr::config::{Config, Integrator, Workspace};
 use cspr::env::gpu::{from_gpu_state, GpuEnvOptions};
 use cspr::env::{BatchedEnv, CpuEnv, GpuEnv, Input, FLAG_INVALID_ACTION, FLAG_TERMINATED, OBS_DIM};
-use cspr::gpu::shader::GpuEnvState;
+use cspr::env::gpu::GpuEnvState;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

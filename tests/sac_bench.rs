@@ -3,7 +3,7 @@
 //! (batch sizes from `CSPR_BENCH_BATCHES`, default 256,1024,4096; updates from
 //! `CSPR_BENCH_UPDATES`, default 20).
 use candle_core::Device;
-use cspr::bench_sac::bench_sac;
+use cspr::bench::sac::bench_sac;
 
 #[test]
 fn bench_sac_writes_one_json_object_per_batch() {

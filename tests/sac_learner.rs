@@ -5,7 +5,7 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use cspr::replay::ReplayBuffer;
-use cspr::sac::networks::Dense;
+use cspr::sac::Dense;
 use cspr::sac::{Activation, Actor, Batch, Kernels, Learner, Mlp, SacConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

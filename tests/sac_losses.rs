@@ -4,7 +4,7 @@
 //! generic candle ops) and both activations.
 use candle_core::{Device, Tensor};
 use cspr::sac::losses::{actor_loss, alpha_loss, critic_loss, critic_target};
-use cspr::sac::networks::{Dense, MlpGrads};
+use cspr::sac::{Dense, MlpGrads};
 use cspr::sac::{Activation, Actor, Batch, Critic, Kernels, Mlp};
 
 const KERNELS: [Kernels; 2] = [Kernels::CpuFused, Kernels::Generic];

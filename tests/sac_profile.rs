@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use cspr::bench_sac::bench_setup;
+use cspr::bench::sac::bench_setup;
 use cspr::sac::{losses, SacConfig};
 
 #[test]
@@ -76,13 +76,13 @@ fn chunks() {
             let (mut learner, mut rb) = bench_setup(b, &dev, &cfg).unwrap();
             learner.update(&rb.sample(b).unwrap()).unwrap();
             let n = (40_000 / b).clamp(10, 200);
-            let c0 = cspr::bench_sac::process_cpu_ns().unwrap_or(0);
+            let c0 = cspr::bench::process_cpu_ns().unwrap_or(0);
             let t0 = Instant::now();
             for _ in 0..n {
                 learner.update(&rb.sample(b).unwrap()).unwrap();
             }
             let wall = t0.elapsed().as_secs_f64() / n as f64;
-            let cpu = (cspr::bench_sac::process_cpu_ns().unwrap_or(0) - c0) as f64 * 1e-9 / n as f64;
+            let cpu = (cspr::bench::process_cpu_ns().unwrap_or(0) - c0) as f64 * 1e-9 / n as f64;
             println!("round {round} batch {b} chunk {chunk:>5}: {:7.2} ms/update wall, {:7.2} ms on-CPU", wall * 1e3, cpu * 1e3);
         }
     }

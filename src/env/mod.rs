@@ -1,5 +1,11 @@
-//! The batched environment API the trainer drives, with two backends behind it:
-//! `gpu` (WGSL kernel through wgpu) and `cpu` (the f64 reference, many environments).
+//! The physics and the batched environments the trainer drives.
+//!
+//! Physics (uses only `config`): [`dynamics`] (the f64 reference, one function per equation),
+//! [`rng`] (the counter-based reset RNG), [`control`] (the PD controller), each mirrored by a
+//! WGSL file in `shaders/`. Batched envs (use the physics): the [`BatchedEnv`] API with two
+//! backends, [`cpu`] (the reference stepping N environments) and [`gpu`] (the WGSL kernels
+//! through wgpu, on the context of `crate::gpu`).
+pub mod control;
 pub mod cpu;
 pub mod dynamics;
 pub mod gpu;
@@ -118,7 +124,7 @@ pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Resu
 /// backend does (shaders/control.wgsl).
 pub struct CpuBackend {
     env: CpuEnv,
-    pd: Option<crate::control::PdController>,
+    pd: Option<control::PdController>,
 }
 
 impl CpuBackend {
@@ -160,7 +166,7 @@ impl BatchedEnv for CpuBackend {
     }
     fn step_pd(&mut self, ctrl: &ControlConfig) -> anyhow::Result<&StepOutput> {
         let states = self.env.states();
-        let pd = self.pd.get_or_insert_with(|| crate::control::PdController::new(ctrl, states));
+        let pd = self.pd.get_or_insert_with(|| control::PdController::new(ctrl, states));
         if pd.ctrl != *ctrl {
             pd.ctrl = ctrl.clone();
         }

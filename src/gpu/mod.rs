@@ -9,12 +9,14 @@
 //!    WARP) are allowed as the fallback.
 //!
 //! The work itself (`env::gpu::GpuEnv`) takes a `&Device` and `&Queue` (through [`GpuContext`]),
-//! so a test can hand in its own.
+//! so a test can hand in its own. This module knows nothing of the environments.
+//!
+//! Errors belong to the work that caused them: every env operation runs inside its own error
+//! scopes ([`GpuContext::scoped`], thread-local in wgpu), so a failed dispatch fails that call
+//! only. Errors outside any scope reach the uncaptured-error slot, which is reported once.
 use anyhow::{anyhow, bail, Context as _, Result};
 use std::fmt::Write as _;
 use std::sync::{Arc, Mutex, OnceLock};
-
-pub mod shader;
 
 /// Everything needed to run kernels on one adapter.
 #[derive(Debug)]
@@ -30,8 +32,8 @@ pub struct GpuContext {
     /// on unified-memory adapters: cpu and integrated): kernels then write straight into memory
     /// the host reads, without a copy.
     pub mappable_primary: bool,
-    /// The first uncaptured device error (validation, out of memory), if any; checked after
-    /// every readback so a failure surfaces as an `Err`, not a panic.
+    /// The first uncaptured device error (outside every error scope) not yet reported; taken by
+    /// [`GpuContext::check_errors`] so a failure surfaces once as an `Err`, not a panic.
     errors: Arc<Mutex<Option<String>>>,
 }
 
@@ -203,10 +205,10 @@ impl GpuContext {
         format!("{} ({:?})", self.info.name, self.info.backend)
     }
 
-    /// Error if the device reported an uncaptured error since it was created.
+    /// Error (once) if the device reported an uncaptured error since the last check.
     pub fn check_errors(&self) -> Result<()> {
-        let slot = self.errors.lock().map_err(|_| anyhow!("gpu error slot poisoned"))?;
-        match &*slot {
+        let mut slot = self.errors.lock().map_err(|_| anyhow!("gpu error slot poisoned"))?;
+        match slot.take() {
             Some(e) => bail!("gpu device error on {}: {e}", self.adapter_name()),
             None => Ok(()),
         }
@@ -238,12 +240,21 @@ impl GpuContext {
 
     /// Run `f` inside a validation error scope; a validation error becomes an `Err` naming `what`.
     pub fn validated<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
-        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        self.scoped(what, || Ok(f()))
+    }
+
+    /// Run `f` inside validation and out-of-memory error scopes of this thread: an error raised
+    /// by the work `f` records and submits becomes its `Err`, naming `what`, and nobody else's.
+    pub fn scoped<T>(&self, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let out = f();
-        if let Some(e) = pollster::block_on(scope.pop()) {
+        let v = pollster::block_on(validation.pop());
+        let o = pollster::block_on(oom.pop());
+        if let Some(e) = v.or(o) {
             bail!("{what} failed on {}: {e}", self.adapter_name());
         }
-        Ok(out)
+        out
     }
 }
 
@@ -265,9 +276,9 @@ fn limits_report(l: &wgpu::Limits, out: &mut String) {
     }
 }
 
-/// What `cspr info` prints about the GPU: every adapter found, the chosen one and why, its limits
-/// and the largest batch the `gpu` backend can serve on it.
-pub fn info_report() -> Result<String> {
+/// What `cspr info` prints about the GPU: every adapter found, the chosen one and why, its
+/// limits; and the chosen adapter's limits (None when there is no adapter).
+pub fn info_report() -> Result<(String, Option<wgpu::Limits>)> {
     let backends = backends_from_env();
     let instance = make_instance(backends);
     let mut s = String::new();
@@ -276,7 +287,7 @@ pub fn info_report() -> Result<String> {
         Ok(c) => c,
         Err(e) => {
             let _ = writeln!(s, "  no adapter: {e:#}");
-            return Ok(s);
+            return Ok((s, None));
         }
     };
     let _ = writeln!(s, "  adapters found: {}", adapters.len());
@@ -293,7 +304,5 @@ pub fn info_report() -> Result<String> {
     limits_report(&l, &mut s);
     let mappable = chosen.features().contains(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS);
     let _ = writeln!(s, "  MAPPABLE_PRIMARY_BUFFERS: {mappable}");
-    let max = crate::env::gpu::max_envs_for_limits(&l);
-    let _ = writeln!(s, "  largest num_envs the gpu backend serves here: {max}");
-    Ok(s)
+    Ok((s, Some(l)))
 }

@@ -13,7 +13,7 @@
 use anyhow::ensure;
 use candle_core::Tensor;
 
-use super::networks::{cpu, Kernels};
+use super::kernels::{cpu, Kernels};
 
 /// Adam's hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -16,17 +16,22 @@ use std::path::Path;
 
 use anyhow::{bail, ensure, Context};
 use candle_core::{DType, Device, Tensor};
-use rand::SeedableRng;
+use candle_nn::{Init, VarBuilder};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::actor::Actor;
 use super::adam::{Adam, AdamConfig};
-use super::config::SacConfig;
+use super::critic::Critic;
+use super::export::activation_name;
+use super::kernels::{ensure_finite, Kernels};
 use super::losses;
-use super::networks::{activation_name, ensure_finite, Actor, Critic, Dense, Kernels, Mlp};
-use super::tensorfile::{get_rng, put_rng, TensorFile, TensorFileWriter};
+use super::mlp::Mlp;
+use super::params::StateSource;
 use super::Batch;
+use crate::config::SacConfig;
+use crate::io::tensorfile::{put_rng, TensorFile, TensorFileWriter};
 
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
@@ -67,15 +72,9 @@ pub struct Learner {
 
 const FORMAT_KEY: &str = "cspr.format";
 const FORMAT: &str = "cspr-sac-learner-v1";
-const RNG_STREAM_INIT: u64 = 0;
+/// ChaCha8 streams of the seed (stream 0 initialises the networks: `params::INIT_STREAM`).
 const RNG_STREAM_UPDATE: u64 = 1;
 const RNG_STREAM_ACT: u64 = 2;
-
-fn stream(seed: u64, s: u64) -> ChaCha8Rng {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    r.set_stream(s);
-    r
-}
 
 fn check_config(cfg: &SacConfig) -> anyhow::Result<()> {
     ensure!((0.0..=1.0).contains(&cfg.gamma), "gamma {} not in [0, 1]", cfg.gamma);
@@ -98,30 +97,69 @@ fn adam_config(lr: f64, cfg: &SacConfig) -> AdamConfig {
 
 /// `"{prefix}.fc{l}.weight"`, `"{prefix}.fc{l}.bias"`, in [`Mlp::params`] order.
 fn param_names(prefix: &str, layers: usize) -> Vec<String> {
-    (0..layers)
-        .flat_map(|l| [format!("{prefix}.fc{l}.weight"), format!("{prefix}.fc{l}.bias")])
-        .collect()
+    (0..layers).flat_map(|l| [format!("{prefix}.fc{l}.weight"), format!("{prefix}.fc{l}.bias")]).collect()
 }
 
-/// Shapes of [`Mlp::params`] for sizes `[in, hidden.., out]` and `members`.
-fn param_shapes(sizes: &[usize], members: usize) -> Vec<Vec<usize>> {
-    sizes.windows(2).flat_map(|w| [vec![members, w[0], w[1]], vec![members, 1, w[1]]]).collect()
+/// Adam's state for `params` (named `names`) under `adam.{opt}`: moments `m.{name}`, `v.{name}`
+/// (zeros when fresh) and the step count `adam.{opt}.step`.
+fn adam_from(
+    vb: &VarBuilder,
+    source: &StateSource,
+    opt: &str,
+    cfg: AdamConfig,
+    names: &[String],
+    params: &[Tensor],
+    kernels: Kernels,
+) -> anyhow::Result<Adam> {
+    let vo = vb.pp("adam").pp(opt);
+    let mut m = Vec::with_capacity(params.len());
+    let mut v = Vec::with_capacity(params.len());
+    for (name, p) in names.iter().zip(params) {
+        m.push(vo.pp("m").get_with_hints(p.shape(), name, Init::Const(0.0))?);
+        v.push(vo.pp("v").get_with_hints(p.shape(), name, Init::Const(0.0))?);
+    }
+    let step = source.counter(&format!("adam.{opt}.step"))?;
+    Ok(Adam { cfg, step, m, v, kernels })
 }
 
 impl Learner {
     /// A fresh learner; every random number derives from `seed`.
     pub fn new(obs_dim: usize, act_dim: usize, cfg: &SacConfig, device: &Device, seed: u64) -> anyhow::Result<Self> {
+        let aliases = vec![("critic_target".to_string(), "critic".to_string())];
+        Self::assemble(obs_dim, act_dim, cfg, device, &StateSource::Fresh { seed, aliases })
+    }
+
+    /// The learner whose state `source` gives: the one constructor of fresh and loaded learners.
+    fn assemble(obs_dim: usize, act_dim: usize, cfg: &SacConfig, device: &Device, source: &StateSource) -> anyhow::Result<Self> {
         check_config(cfg)?;
         ensure!(obs_dim > 0 && act_dim > 0, "obs_dim and act_dim must be positive");
         let kernels = Kernels::for_device(device, cfg.generic_kernels);
-        let mut rng = stream(seed, RNG_STREAM_INIT);
-        let actor = Actor::new(obs_dim, act_dim, cfg, kernels, device, &mut rng)?;
-        let critic = Critic::new(obs_dim, act_dim, cfg, kernels, device, &mut rng)?;
-        let critic_target = Critic { mlp: critic.mlp.deep_clone()?, ..critic.clone() };
-        let log_alpha = Tensor::from_vec(vec![cfg.alpha_init.ln() as f32], 1, device)?;
-        let opt_actor = Adam::new(adam_config(cfg.lr_actor, cfg), &actor.mlp.params(), kernels)?;
-        let opt_critic = Adam::new(adam_config(cfg.lr_critic, cfg), &critic.mlp.params(), kernels)?;
-        let opt_alpha = Adam::new(adam_config(cfg.lr_alpha, cfg), std::slice::from_ref(&log_alpha), kernels)?;
+        let vb = source.var_builder(device);
+        let actor = Actor::new(&vb.pp("actor"), obs_dim, act_dim, cfg, kernels)?;
+        let critic = Critic::new(&vb.pp("critic"), obs_dim, act_dim, cfg, kernels)?;
+        let critic_target = Critic::new(&vb.pp("critic_target"), obs_dim, act_dim, cfg, kernels)?;
+        let log_alpha = vb.get_with_hints(1, "log_alpha", Init::Const(cfg.alpha_init.ln()))?;
+        let (na, nc) = (actor.mlp.layers.len(), critic.mlp.layers.len());
+        let opt_actor =
+            adam_from(&vb, source, "actor", adam_config(cfg.lr_actor, cfg), &param_names("actor", na), &actor.mlp.params(), kernels)?;
+        let opt_critic = adam_from(
+            &vb,
+            source,
+            "critic",
+            adam_config(cfg.lr_critic, cfg),
+            &param_names("critic", nc),
+            &critic.mlp.params(),
+            kernels,
+        )?;
+        let opt_alpha = adam_from(
+            &vb,
+            source,
+            "alpha",
+            adam_config(cfg.lr_alpha, cfg),
+            &["log_alpha".to_string()],
+            std::slice::from_ref(&log_alpha),
+            kernels,
+        )?;
         Ok(Self {
             cfg: cfg.clone(),
             obs_dim,
@@ -135,9 +173,9 @@ impl Learner {
             opt_actor,
             opt_critic,
             opt_alpha,
-            rng_update: stream(seed, RNG_STREAM_UPDATE),
-            rng_act: stream(seed, RNG_STREAM_ACT),
-            updates: 0,
+            rng_update: source.rng("rng.update", RNG_STREAM_UPDATE)?,
+            rng_act: source.rng("rng.act", RNG_STREAM_ACT)?,
+            updates: source.counter("updates")?,
         })
     }
 
@@ -410,76 +448,7 @@ impl Learner {
                 cfg.log_std_max
             );
         }
-        let kernels = Kernels::for_device(device, cfg.generic_kernels);
-        let mut actor_sizes = vec![obs_dim];
-        actor_sizes.extend(&cfg.actor_hidden);
-        actor_sizes.push(2 * act_dim);
-        let mut critic_sizes = vec![obs_dim + act_dim];
-        critic_sizes.extend(&cfg.critic_hidden);
-        critic_sizes.push(1);
-
-        let read_params = |prefix: &str, sizes: &[usize], members: usize| -> anyhow::Result<Vec<Tensor>> {
-            param_names(prefix, sizes.len() - 1)
-                .iter()
-                .zip(param_shapes(sizes, members))
-                .map(|(n, s)| f.f32(n, &s, device))
-                .collect()
-        };
-        let mlp = |params: Vec<Tensor>| -> anyhow::Result<Mlp> {
-            let layers = params.chunks_exact(2).map(|c| Dense { weight: c[0].clone(), bias: c[1].clone() }).collect();
-            Mlp::from_layers(layers, cfg.activation, kernels)
-        };
-        let actor_params = read_params("actor", &actor_sizes, 1)?;
-        let critic_params = read_params("critic", &critic_sizes, 2)?;
-        let target_params = read_params("critic_target", &critic_sizes, 2)?;
-        let actor = Actor::from_mlp(mlp(actor_params)?, act_dim, cfg.log_std_min, cfg.log_std_max)?;
-        let critic = Critic::from_mlp(mlp(critic_params)?, obs_dim, act_dim)?;
-        let critic_target = Critic::from_mlp(mlp(target_params)?, obs_dim, act_dim)?;
-        let log_alpha = f.f32("log_alpha", &[1], device)?;
-
-        let read_adam = |name: &str, lr: f64, pnames: Vec<String>, shapes: Vec<Vec<usize>>| -> anyhow::Result<Adam> {
-            let mut m = Vec::new();
-            let mut v = Vec::new();
-            for (pn, s) in pnames.iter().zip(&shapes) {
-                m.push(f.f32(&format!("adam.{name}.m.{pn}"), s, device)?);
-                v.push(f.f32(&format!("adam.{name}.v.{pn}"), s, device)?);
-            }
-            let step = f.u64s(&format!("adam.{name}.step"), 1)?[0];
-            Ok(Adam { cfg: adam_config(lr, cfg), step, m, v, kernels })
-        };
-        let opt_actor = read_adam(
-            "actor",
-            cfg.lr_actor,
-            param_names("actor", actor_sizes.len() - 1),
-            param_shapes(&actor_sizes, 1),
-        )?;
-        let opt_critic = read_adam(
-            "critic",
-            cfg.lr_critic,
-            param_names("critic", critic_sizes.len() - 1),
-            param_shapes(&critic_sizes, 2),
-        )?;
-        let opt_alpha = read_adam("alpha", cfg.lr_alpha, vec!["log_alpha".into()], vec![vec![1]])?;
-        let updates = f.u64s("updates", 1)?[0];
-        let rng_update = get_rng(&f, "rng.update").with_context(|| format!("{p}: rng.update"))?;
-        let rng_act = get_rng(&f, "rng.act").with_context(|| format!("{p}: rng.act"))?;
-        Ok(Self {
-            cfg: cfg.clone(),
-            obs_dim,
-            act_dim,
-            device: device.clone(),
-            kernels,
-            actor,
-            critic,
-            critic_target,
-            log_alpha,
-            opt_actor,
-            opt_critic,
-            opt_alpha,
-            rng_update,
-            rng_act,
-            updates,
-        })
+        Self::assemble(obs_dim, act_dim, cfg, device, &StateSource::File(&f)).with_context(|| format!("loading {p}"))
     }
 
     /// Writes the actor alone (see [`Actor::export`] for names and layouts).

@@ -10,7 +10,9 @@ use anyhow::Context;
 use candle_core::{DType, Tensor};
 
 use super::distribution::SquashedSample;
-use super::networks::{Actor, Critic, MlpGrads};
+use super::actor::Actor;
+use super::critic::Critic;
+use super::mlp::MlpGrads;
 use super::Batch;
 
 /// The critic's regression target, eq. 14 with clipped double-Q and the soft value:

@@ -1,59 +1,13 @@
-//! The WGSL program of the batched env and the host structs shared with it.
-//!
-//! `shaders/{rng,physics,control,step}.wgsl` are concatenated into one module. Mode choices
-//! (integrator, reward, workspace, observation, action mode, input) are pipeline-overridable
-//! constants; numbers live in the uniform [`GpuParams`]; state in storage buffers of
-//! [`GpuEnvState`]. `tests/gpu_layout.rs` checks both structs against the WGSL layout (naga).
-use crate::config::{ActionMode, ControlConfig, Integrator, Observation, Reference, Reward, Workspace};
-use crate::env::dynamics::Params;
+//! Memory shared with the WGSL kernels: the uniform [`GpuParams`], the per-environment row
+//! [`GpuEnvState`], the io buffer's sections ([`IoLayout`]), and the limits that decide how many
+//! environments an adapter can serve. `tests/gpu_layout.rs` checks both structs against the WGSL
+//! layout (naga).
+use super::program::{STORAGE_BINDINGS, WORKGROUP_SIZE};
+use crate::config::{ControlConfig, Observation};
+use crate::env::control::PdGains;
+use crate::env::dynamics::{Params, V2};
+use crate::env::ACT_DIM;
 use bytemuck::{Pod, Zeroable};
-
-/// The shader files, in concatenation order.
-pub const SHADER_FILES: [(&str, &str); 4] = [
-    ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
-    ("physics.wgsl", include_str!("../../shaders/physics.wgsl")),
-    ("control.wgsl", include_str!("../../shaders/control.wgsl")),
-    ("step.wgsl", include_str!("../../shaders/step.wgsl")),
-];
-
-/// The whole program: every file of [`SHADER_FILES`], each after a comment naming it.
-pub fn shader_source() -> String {
-    let mut s = String::new();
-    for (name, text) in SHADER_FILES {
-        s.push_str("// ---- ");
-        s.push_str(name);
-        s.push_str(" ----\n");
-        s.push_str(text);
-        s.push('\n');
-    }
-    s
-}
-
-/// Invocations per workgroup of every kernel (the WGSL `override WG`), unless an env is built
-/// with another (`GpuEnvOptions::workgroup_size`).
-pub const WORKGROUP_SIZE: u32 = 64;
-
-/// Entry points of the program.
-pub const ENTRY_STEP: &str = "step_main";
-pub const ENTRY_RESET_DONE: &str = "reset_done_main";
-pub const ENTRY_RESET: &str = "reset_main";
-pub const ENTRY_STARTS: &str = "starts_main";
-pub const ENTRY_BENCH: &str = "bench_main";
-pub const ENTRY_RNG: &str = "rng_main";
-
-/// Values of `override INPUT_MODE` (what drives `step_main`).
-pub const INPUT_ACTIONS: u32 = 0;
-pub const INPUT_TENSIONS: u32 = 1;
-pub const INPUT_PD: u32 = 2;
-
-/// Bindings of group 0 (step.wgsl).
-pub const BINDING_PARAMS: u32 = 0;
-pub const BINDING_STATES: u32 = 1;
-pub const BINDING_INPUTS: u32 = 2;
-pub const BINDING_TENSION: u32 = 3;
-pub const BINDING_STARTS: u32 = 4;
-/// Storage bindings per kernel (all of group 0 but the uniform).
-pub const STORAGE_BINDINGS: u32 = 4;
 
 /// The uniform `Params` of physics.wgsl (f32; derived values computed in f64 first).
 #[repr(C)]
@@ -174,7 +128,7 @@ impl GpuParams {
     /// Gains and reference duration of the PD controller (`control::PdGains::from_config`, in
     /// f64); the reference kind is a pipeline constant (`reference_constant`).
     pub fn set_control(&mut self, ctrl: &ControlConfig) {
-        let g = crate::control::PdGains::from_config(ctrl);
+        let g = PdGains::from_config(ctrl);
         self.kp = g.kp as f32;
         self.kd = g.kd as f32;
         self.ref_time = ctrl.reference_time as f32;
@@ -256,56 +210,141 @@ pub fn observe(s: &GpuEnvState, observation: Observation, gp: &GpuParams) -> [f3
     }
 }
 
-/// The WGSL `REFERENCE` of a control reference.
-pub fn reference_constant(r: Reference) -> u32 {
-    match r {
-        Reference::Step => 0,
-        Reference::Quintic => 1,
+/// Bytes per environment of each binding.
+pub const STATE_BYTES: u64 = std::mem::size_of::<GpuEnvState>() as u64;
+pub const INPUT_BYTES: u64 = (ACT_DIM * 4) as u64;
+pub const TENSION_BYTES: u64 = (ACT_DIM * 4) as u64;
+pub const START_BYTES: u64 = 8;
+/// Section alignment inside the io buffer (>= every adapter's storage offset alignment).
+pub const SECTION_ALIGN: u64 = 256;
+
+fn align_up(x: u64, a: u64) -> u64 {
+    x.div_ceil(a) * a
+}
+
+/// Byte offsets of the sections of the io buffer for `n` environments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IoLayout {
+    pub n: u64,
+    pub states: u64,
+    pub tension: u64,
+    pub total: u64,
+}
+
+impl IoLayout {
+    pub fn new(n: u64, align: u64) -> Self {
+        let states = 0;
+        let tension = align_up(states + STATE_BYTES * n, align);
+        let total = align_up(tension + TENSION_BYTES * n, align);
+        Self { n, states, tension, total }
+    }
+    pub fn states_end(&self) -> u64 {
+        self.states + STATE_BYTES * self.n
+    }
+    /// End of what every step reads back: the rows (state, flags, reward, error).
+    pub fn main_end(&self) -> u64 {
+        self.states_end()
+    }
+    /// End of what a recording step reads back (tension too).
+    pub fn tension_end(&self) -> u64 {
+        self.tension + TENSION_BYTES * self.n
     }
 }
 
-/// What a pipeline is specialised for beyond the Config: workgroup size, input, recording,
-/// the PD reference.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct Specialisation {
-    pub workgroup_size: u32,
-    pub input_mode: u32,
-    pub record_tension: bool,
-    pub reference: u32,
+/// Workgroup counts (x, y) covering `invocations`, 2-D when one dimension is not enough.
+pub fn dispatch_size(invocations: u64, wg: u32, max_per_dim: u32) -> Option<(u32, u32)> {
+    let groups = invocations.div_ceil(wg as u64).max(1);
+    let max = max_per_dim as u64;
+    if groups <= max {
+        return Some((groups as u32, 1));
+    }
+    let y = groups.div_ceil(max);
+    let x = groups.div_ceil(y);
+    (y <= max).then_some((x as u32, y as u32))
 }
 
-/// The pipeline-overridable constants of a pipeline: modes from `prm`, the rest from `spec`.
-pub fn override_constants(prm: &Params, spec: Specialisation) -> Vec<(&'static str, f64)> {
-    let integrator = match prm.integrator {
-        Integrator::Euler => 0.0,
-        Integrator::Rk4 => 1.0,
-    };
-    let reward = match prm.reward {
-        Reward::R1 => 0.0,
-        Reward::R2 => 1.0,
-        Reward::R3 => 2.0,
-    };
-    let workspace = match prm.workspace {
-        Workspace::Walls => 0.0,
-        Workspace::Terminate => 1.0,
-    };
-    let observation = match prm.observation {
-        Observation::Paper => 0.0,
-        Observation::Relative => 1.0,
-    };
-    let action = match prm.action {
-        ActionMode::Absolute => 0.0,
-        ActionMode::Residual => 1.0,
-    };
-    vec![
-        ("WG", spec.workgroup_size as f64),
-        ("INPUT_MODE", spec.input_mode as f64),
-        ("RECORD_TENSION", if spec.record_tension { 1.0 } else { 0.0 }),
-        ("REFERENCE", spec.reference as f64),
-        ("INTEGRATOR", integrator),
-        ("REWARD", reward),
-        ("WORKSPACE", workspace),
-        ("OBSERVATION", observation),
-        ("ACTION_MODE", action),
-    ]
+/// Why `n` environments cannot be served under `limits`, if they cannot.
+pub fn check_limits(n: u64, limits: &wgpu::Limits, wg: u32) -> std::result::Result<(), String> {
+    let max_bind = limits.max_storage_buffer_binding_size;
+    let bindings = [
+        ("state", STATE_BYTES * n),
+        ("input", INPUT_BYTES * n),
+        ("tension", TENSION_BYTES * n),
+        ("episode start", START_BYTES * n),
+    ];
+    for (what, bytes) in bindings {
+        if bytes > max_bind {
+            return Err(format!(
+                "the {what} binding needs {bytes} bytes, above max_storage_buffer_binding_size = {max_bind}"
+            ));
+        }
+    }
+    let io = IoLayout::new(n, SECTION_ALIGN).total;
+    if io > limits.max_buffer_size {
+        return Err(format!("the io buffer needs {io} bytes, above max_buffer_size = {}", limits.max_buffer_size));
+    }
+    if limits.max_storage_buffers_per_shader_stage < STORAGE_BINDINGS {
+        return Err(format!(
+            "the kernels bind {} storage buffers, above max_storage_buffers_per_shader_stage = {}",
+            STORAGE_BINDINGS,
+            limits.max_storage_buffers_per_shader_stage
+        ));
+    }
+    if wg > limits.max_compute_invocations_per_workgroup || wg > limits.max_compute_workgroup_size_x {
+        return Err(format!(
+            "workgroup size {wg} above max_compute_invocations_per_workgroup = {} / max_compute_workgroup_size_x = {}",
+            limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_x
+        ));
+    }
+    // u32 indices (2n + 1 for the vec2 arrays), 2-D dispatch.
+    if 2 * n + 1 > u32::MAX as u64 || dispatch_size(n, wg, limits.max_compute_workgroups_per_dimension).is_none() {
+        return Err(format!("{n} environments exceed the dispatch grid (u32 indices, 2-D workgroups)"));
+    }
+    Ok(())
+}
+
+/// The largest number of environments a `GpuEnv` serves under `limits` (default workgroup size).
+pub fn max_envs_for_limits(limits: &wgpu::Limits) -> usize {
+    let wg = WORKGROUP_SIZE.min(limits.max_compute_invocations_per_workgroup).max(1);
+    if check_limits(1, limits, wg).is_err() {
+        return 0;
+    }
+    let (mut lo, mut hi) = (1u64, u32::MAX as u64);
+    while lo < hi {
+        let mid = lo + (hi - lo + 1) / 2;
+        if check_limits(mid, limits, wg).is_ok() {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    lo as usize
+}
+
+/// An f64 reference state rounded to the device's f32 state.
+pub fn to_gpu_state(s: &crate::env::dynamics::EnvState) -> GpuEnvState {
+    let f = |v: V2| [v.x as f32, v.y as f32];
+    GpuEnvState {
+        p: f(s.p),
+        v: f(s.v),
+        target: f(s.target),
+        step_flags: s.step & MAX_EPISODE_STEPS,
+        episode: s.episode,
+        a: f(s.a),
+        reward: 0.0,
+        error: 0.0,
+    }
+}
+
+/// A device state widened to the f64 reference state (exact).
+pub fn from_gpu_state(s: &GpuEnvState) -> crate::env::dynamics::EnvState {
+    let w = |v: [f32; 2]| V2::new(v[0] as f64, v[1] as f64);
+    crate::env::dynamics::EnvState {
+        p: w(s.p),
+        v: w(s.v),
+        a: w(s.a),
+        target: w(s.target),
+        step: s.step(),
+        episode: s.episode,
+    }
 }

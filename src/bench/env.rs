@@ -20,9 +20,10 @@
 //! the row was measured.
 use crate::config::{Backend, Config, Integrator};
 use crate::env::dynamics::{self, EnvState, Params};
-use crate::env::gpu::{GpuEnv, GpuEnvOptions};
+use crate::env::gpu::{GpuEnv, GpuEnvOptions, GpuEnvState};
 use crate::env::{rng, BatchedEnv, CpuEnv, Input, ACT_DIM};
 use crate::gpu::GpuContext;
+use std::sync::Arc;
 use anyhow::{Context as _, Result};
 use rand::{Rng, SeedableRng};
 use std::io::Write;
@@ -202,12 +203,51 @@ fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> Result<(f64, Option<f6
     Ok(rates(n, steps, t))
 }
 
+/// The benchmark and test kernels (`shaders/bench.wgsl`), appended to an env's program by
+/// [`bench_gpu_env`].
+pub const BENCH_WGSL: (&str, &str) = ("bench.wgsl", include_str!("../../shaders/bench.wgsl"));
+
+/// A `GpuEnv` whose program also holds the bench and test kernels (`BENCH_WGSL`).
+pub fn bench_gpu_env(ctx: Arc<GpuContext>, cfg: &Config, envs: usize, opts: GpuEnvOptions) -> Result<GpuEnv> {
+    GpuEnv::with_context(ctx, cfg, envs, GpuEnvOptions { extra_wgsl: Some(BENCH_WGSL), ..opts })
+}
+
+/// The physics alone: `steps` steps of every environment of `env` (built by [`bench_gpu_env`])
+/// with actions generated on the device (`bench_action`), `steps_per_dispatch` steps per
+/// invocation with the state in registers, every dispatch in one submission per chunk size,
+/// nothing read back; waits for the device. Full step semantics (walls, reward, auto-reset);
+/// the outputs on the device hold the sums of the last dispatch afterwards.
+pub fn step_kernel_only(env: &mut GpuEnv, steps: u32, steps_per_dispatch: u32) -> Result<()> {
+    let k = steps_per_dispatch.clamp(1, steps.max(1));
+    let (full, rem) = (steps / k, steps % k);
+    for (count, per) in [(full, k), (u32::from(rem > 0), rem)] {
+        if count > 0 {
+            env.dispatch_extra("bench_main", per, count)?;
+        }
+    }
+    Ok(())
+}
+
+/// Draws `draw_u32(seed, env, episode, k)` computed on the device for every env and k = 0..4,
+/// in that order (tests hold them against `env::rng`); `env` built by [`bench_gpu_env`]. The
+/// env's state is kept.
+pub fn rng_draws(env: &mut GpuEnv, seed: u64, episode: u32) -> Result<Vec<u32>> {
+    let keep = env.read_states()?;
+    let snap_seed = env.snapshot()?.seed;
+    env.set_uniform_seed(seed);
+    let r = env.dispatch_extra("rng_main", episode, 1).and_then(|_| env.read_states());
+    env.set_uniform_seed(snap_seed);
+    env.write_states(&keep)?;
+    let st: Vec<GpuEnvState> = r?;
+    Ok(st.iter().flat_map(|s| [s.target[0].to_bits(), s.target[1].to_bits(), s.step_flags, s.episode]).collect())
+}
+
 /// Time the gpu kernel alone: `steps` steps, `per_dispatch` per invocation: (wall rate,
 /// idle-estimate rate).
 pub fn time_gpu_kernel(env: &mut GpuEnv, steps: u32, per_dispatch: u32) -> Result<(f64, Option<f64>)> {
     env.reset(0)?;
-    env.step_kernel_only(warmup(steps).min(per_dispatch.max(1)), per_dispatch)?;
-    let t = timed(|| env.step_kernel_only(steps, per_dispatch))?;
+    step_kernel_only(env, warmup(steps).min(per_dispatch.max(1)), per_dispatch)?;
+    let t = timed(|| step_kernel_only(env, steps, per_dispatch))?;
     Ok(rates(env.num_envs(), steps, t))
 }
 
@@ -239,7 +279,7 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
         }
         Backend::Gpu => {
             let ctx = GpuContext::shared()?;
-            let mut env = GpuEnv::with_context(ctx.clone(), &cfg, envs, GpuEnvOptions::default())?;
+            let mut env = bench_gpu_env(ctx.clone(), &cfg, envs, GpuEnvOptions::default())?;
             let full = time_full(&mut env, steps)?;
             let per = KERNEL_STEPS_PER_DISPATCH.min(steps);
             let kernel = time_gpu_kernel(&mut env, steps, per)?;

@@ -15,7 +15,7 @@
 //! episode began is `step * dt`, and the start is the position the robot had at step 0 (the
 //! caller keeps it; `refresh_starts` / `PdController` do that from `EnvState::step == 0`).
 use crate::config::{ControlConfig, Reference};
-use crate::env::dynamics::{cable_units, holdable, EnvState, Params, V2};
+use super::dynamics::{cable_units, holdable, EnvState, Params, V2};
 
 /// Relative threshold on det(M) / (|e1| |e2|) below which M is treated as singular (the
 /// unconstrained solve is skipped; the edge search alone gives the exact optimum then).

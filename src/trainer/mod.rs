@@ -1,18 +1,30 @@
 //! The training loop: N environments in lockstep -> actor samples N actions -> step -> N
 //! transitions into the replay buffer -> G gradient updates on fresh batches of size B.
 //! It only orders the steps; physics lives in `env`, learning in `sac` and `replay`.
-use crate::checkpoint::{self, write_atomic};
-use crate::config::{Config, LearnerDevice};
-use crate::env::{self, BatchedEnv, EnvSnapshot, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
+//!
+//! A run is assembled in one place ([`Trainer::assemble`]): a fresh run and a resumed one differ
+//! only in where their state comes from ([`RunState`]). Nothing is written into the run directory
+//! until every part (device, environments, learner) has been built, so a run that cannot start
+//! leaves no trace.
+pub mod checkpoint;
+mod state;
+
+pub use state::StageTimes;
+
+use crate::config::Config;
+use crate::env::{self, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
 use crate::eval::{self, Driver, EvalReport, EvalSet};
+use crate::io::write_atomic;
 use crate::metrics::{MetricsLog, MetricsRow};
 use crate::replay::ReplayBuffer;
-use crate::sac::{Learner, UpdateStats};
+use crate::sac::{Actor, Learner};
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
-use rand::{Rng, SeedableRng};
+use checkpoint::EnvFile;
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
+use state::{StatsRecord, TrainerState};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -23,75 +35,8 @@ const BEST_POLICY: &str = "best_policy.safetensors";
 /// How many checkpoints a run keeps.
 const KEEP_CHECKPOINTS: usize = 2;
 
-/// Seconds spent in each stage since the run began (kept across resumes).
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct StageTimes {
-    /// Stepping the environments (on the GPU backend: upload, dispatch, read back).
-    pub env: f64,
-    /// Host-side work between env and learner: assembling transitions, replay insertion.
-    pub transfer: f64,
-    /// Actor inference for the N actions.
-    pub actor: f64,
-    /// Gradient updates (sampling batches included).
-    pub update: f64,
-    pub eval: f64,
-    pub checkpoint: f64,
-}
-
-/// Accumulators of the current log interval.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-struct Interval {
-    reward_sum: f64,
-    error_sum: f64,
-    steps: u64,
-    return_sum: f64,
-    episodes: u64,
-    invalid: u64,
-}
-
-/// Everything of the trainer apart from learner, replay and env (those have their own files).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct TrainerState {
-    env_steps: u64,
-    iterations: u64,
-    wall_s: f64,
-    times: StageTimes,
-    interval: Interval,
-    next_log: u64,
-    next_eval: u64,
-    next_checkpoint: u64,
-    rng_seed: [u8; 32],
-    rng_word_pos: String,
-    last_stats: Option<StatsRecord>,
-    last_eval: Option<(f64, f64, f64)>,
-    last_select: Option<f64>,
-    /// Selection score and env steps of the best policy so far (`train.select_best`).
-    best: Option<(f64, u64)>,
-    last_log_wall: f64,
-    last_log_steps: u64,
-    last_log_updates: u64,
-}
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-struct StatsRecord {
-    critic_loss: f64,
-    actor_loss: f64,
-    alpha: f64,
-    entropy: f64,
-    q_mean: f64,
-}
-
-impl From<&UpdateStats> for StatsRecord {
-    fn from(s: &UpdateStats) -> Self {
-        Self {
-            critic_loss: s.critic_loss as f64,
-            actor_loss: s.actor_loss as f64,
-            alpha: s.alpha as f64,
-            entropy: s.entropy as f64,
-            q_mean: s.q_mean as f64,
-        }
-    }
-}
+/// Salt of the replay buffer's sampling seed (from `train.seed`).
+const REPLAY_SEED_SALT: u64 = 0x5EED_BA5E;
 
 /// Hooks the CLI uses to show progress.
 pub trait Progress {
@@ -107,19 +52,6 @@ impl Progress for NoProgress {
     fn finish(&mut self, _: &str) {}
 }
 
-pub fn learner_device(cfg: &Config) -> Result<Device> {
-    match cfg.train.device {
-        LearnerDevice::Cpu => Ok(Device::Cpu),
-        LearnerDevice::Cuda => {
-            if cfg!(feature = "cuda") {
-                Device::new_cuda(0).context("train.device = \"cuda\": cannot open CUDA device 0")
-            } else {
-                anyhow::bail!("train.device = \"cuda\" but this cspr was built without the `cuda` feature")
-            }
-        }
-    }
-}
-
 /// The training environments' config: `train.episode_steps` replaces the episode length.
 fn train_env_config(cfg: &Config) -> Config {
     let mut c = cfg.clone();
@@ -129,21 +61,28 @@ fn train_env_config(cfg: &Config) -> Config {
     c
 }
 
+/// Where a run's state comes from: nothing (a fresh run) or a checkpoint directory.
+pub enum RunState {
+    Fresh,
+    Checkpoint(PathBuf),
+}
+
 pub struct Trainer {
     cfg: Config,
     dir: PathBuf,
     device: Device,
     env: Box<dyn BatchedEnv>,
-    eval_env: Option<Box<dyn BatchedEnv>>,
+    eval_env: Box<dyn BatchedEnv>,
     eval_set: EvalSet,
-    select_env: Option<Box<dyn BatchedEnv>>,
+    /// The selection set and its env (`train.select_best`).
+    select: Option<(EvalSet, Box<dyn BatchedEnv>)>,
     learner: Learner,
     replay: ReplayBuffer,
     obs: Vec<f32>,
     ep_returns: Vec<f64>,
     rng: ChaCha8Rng,
     st: TrainerState,
-    metrics: MetricsLog,
+    metrics: Option<MetricsLog>,
 }
 
 /// The result of a finished run.
@@ -157,108 +96,114 @@ pub struct RunSummary {
 }
 
 impl Trainer {
-    /// A new run in `dir` (created; must not hold a run already).
-    pub fn create(cfg: &Config, dir: &Path) -> Result<Self> {
+    /// A new run of `cfg` in `dir` (which must not hold a run already), in group `group` (the
+    /// config's name, for plots and reports). `config.toml` and `run.json` are written once the
+    /// run is assembled.
+    pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
         if dir.join("config.toml").exists() {
             anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
         }
+        let mut t = Self::assemble(cfg.clone(), dir, RunState::Fresh)?;
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
         write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-        let device = learner_device(cfg)?;
-        let n = cfg.train.num_envs;
-        let seed = cfg.train.seed;
-        let mut env = env::make_env(&train_env_config(cfg), cfg.train.backend, n)?;
-        let obs = env.reset(seed)?;
-        let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
-        let replay = ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, seed ^ 0x5EED_BA5E)?;
-        let rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x0A11_CE5));
-        let t = &cfg.train;
-        let st = TrainerState {
-            env_steps: 0,
-            iterations: 0,
-            wall_s: 0.0,
-            times: StageTimes::default(),
-            interval: Interval::default(),
-            next_log: t.log_interval,
-            next_eval: if t.eval_interval > 0 { t.eval_interval } else { u64::MAX },
-            next_checkpoint: if t.checkpoint_interval > 0 { t.checkpoint_interval } else { u64::MAX },
-            rng_seed: rng.get_seed(),
-            rng_word_pos: "0".into(),
-            last_stats: None,
-            last_eval: None,
-            last_select: None,
-            best: None,
-            last_log_wall: 0.0,
-            last_log_steps: 0,
-            last_log_updates: 0,
-        };
-        let metrics = MetricsLog::open(&dir.join("metrics.csv"), Some(0))?;
-        Ok(Self {
-            eval_set: EvalSet::from_config(cfg, cfg.eval.episodes, cfg.eval.seed),
-            cfg: cfg.clone(),
-            dir: dir.to_path_buf(),
-            device,
-            env,
-            eval_env: None,
-            select_env: None,
-            learner,
-            replay,
-            obs,
-            ep_returns: vec![0.0; n],
-            rng,
-            st,
-            metrics,
-        })
+        let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
+        write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
+        t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(0))?);
+        Ok(t)
     }
 
-    /// Continue the run in `dir` from its latest checkpoint.
+    /// Continue the run in `dir` from its newest checkpoint that loads; an unreadable newer one
+    /// is reported on stderr and skipped (and left in place).
     pub fn resume(dir: &Path) -> Result<Self> {
         let cfg = Config::from_file(&dir.join("config.toml"))?;
-        let ckpt = checkpoint::latest_checkpoint(dir)?;
-        let device = learner_device(&cfg)?;
-        let st: TrainerState = serde_json::from_slice(
-            &std::fs::read(ckpt.join("trainer.json")).with_context(|| format!("cannot read {}/trainer.json", ckpt.display()))?,
-        )
-        .with_context(|| format!("malformed {}/trainer.json", ckpt.display()))?;
-        let learner = Learner::load(&ckpt.join("learner.safetensors"), &cfg.sac, &device)
-            .with_context(|| format!("cannot load the learner from {}", ckpt.display()))?;
-        let replay_path = ckpt.join("replay.safetensors");
-        let replay = if replay_path.exists() {
-            ReplayBuffer::load(&replay_path, &device).with_context(|| format!("cannot load {}", replay_path.display()))?
-        } else {
-            ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, cfg.train.seed ^ st.env_steps)?
-        };
-        let n = cfg.train.num_envs;
-        let mut env = env::make_env(&train_env_config(&cfg), cfg.train.backend, n)?;
-        let (snap, obs, ep_returns) = load_env_file(&ckpt.join("env.safetensors"), n)?;
-        env.restore(&snap)?;
-        let mut rng = ChaCha8Rng::from_seed(st.rng_seed);
-        rng.set_word_pos(st.rng_word_pos.parse::<u128>().context("trainer.json: rng_word_pos")?);
-        let metrics = MetricsLog::open(&dir.join("metrics.csv"), Some(st.env_steps))?;
-        let best_in_ckpt = ckpt.join(BEST_POLICY);
-        if best_in_ckpt.exists() {
-            let bytes = std::fs::read(&best_in_ckpt).with_context(|| format!("cannot read {}", best_in_ckpt.display()))?;
-            write_atomic(&dir.join(BEST_POLICY), &bytes)?;
-        } else if dir.join(BEST_POLICY).exists() {
-            // Written after the checkpoint by the run that crashed: not part of this state.
-            std::fs::remove_file(dir.join(BEST_POLICY))?;
+        let mut last_err = None;
+        for ckpt in checkpoint::checkpoints_newest_first(dir)? {
+            match Self::assemble(cfg.clone(), dir, RunState::Checkpoint(ckpt.clone())) {
+                Ok(mut t) => {
+                    if let Some(e) = &last_err {
+                        eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
+                    }
+                    t.restore_best_policy(&ckpt)?;
+                    t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(t.st.env_steps))?);
+                    return Ok(t);
+                }
+                Err(e) => last_err = Some(e.context(format!("checkpoint {}", ckpt.display()))),
+            }
         }
+        Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
+    }
+
+    /// Build every part of a run of `cfg` in `dir` from `state`; writes nothing.
+    fn assemble(cfg: Config, dir: &Path, state: RunState) -> Result<Self> {
+        let device = crate::device::open(cfg.train.device)?;
+        let n = cfg.train.num_envs;
+        let seed = cfg.train.seed;
+        let mut env = env::make_env(&train_env_config(&cfg), cfg.train.backend, n)?;
+        let eval_set = EvalSet::from_config(&cfg, cfg.eval.episodes, cfg.eval.seed);
+        let eval_env = env::make_env(&cfg, cfg.train.backend, eval_set.len())?;
+        let select = if cfg.train.select_best {
+            let set = EvalSet::from_config(&cfg, cfg.eval.select_episodes, cfg.eval.seed.wrapping_add(1));
+            let env = env::make_env(&cfg, cfg.train.backend, set.len())?;
+            Some((set, env))
+        } else {
+            None
+        };
+        let (st, learner, replay, obs, ep_returns) = match &state {
+            RunState::Fresh => {
+                let obs = env.reset(seed)?;
+                let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
+                let replay = ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, seed ^ REPLAY_SEED_SALT)?;
+                (TrainerState::fresh(&cfg), learner, replay, obs, vec![0.0; n])
+            }
+            RunState::Checkpoint(ckpt) => {
+                let path = ckpt.join("trainer.json");
+                let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+                let st: TrainerState =
+                    serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+                let learner = Learner::load(&ckpt.join("learner.safetensors"), &cfg.sac, &device)?;
+                let replay_path = ckpt.join("replay.safetensors");
+                let replay = if replay_path.exists() {
+                    ReplayBuffer::load(&replay_path, &device).with_context(|| format!("cannot load {}", replay_path.display()))?
+                } else {
+                    // Saved without it (train.checkpoint_replay = false): a fresh buffer, not exact.
+                    let s = seed ^ REPLAY_SEED_SALT ^ st.env_steps;
+                    ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, s)?
+                };
+                let ef = EnvFile::load(&ckpt.join("env.safetensors"), n)?;
+                env.restore(&ef.snapshot)?;
+                (st, learner, replay, ef.obs, ef.episode_returns)
+            }
+        };
         Ok(Self {
-            eval_set: EvalSet::from_config(&cfg, cfg.eval.episodes, cfg.eval.seed),
+            rng: st.rng()?,
             cfg,
             dir: dir.to_path_buf(),
             device,
             env,
-            eval_env: None,
-            select_env: None,
+            eval_env,
+            eval_set,
+            select,
             learner,
             replay,
             obs,
             ep_returns,
-            rng,
             st,
-            metrics,
+            metrics: None,
         })
+    }
+
+    /// The best policy of a resumed run is the one its checkpoint holds (a newer file was
+    /// written after the checkpoint by the run that crashed).
+    fn restore_best_policy(&self, ckpt: &Path) -> Result<()> {
+        let in_ckpt = ckpt.join(BEST_POLICY);
+        let here = self.dir.join(BEST_POLICY);
+        if in_ckpt.exists() {
+            let bytes = std::fs::read(&in_ckpt).with_context(|| format!("cannot read {}", in_ckpt.display()))?;
+            write_atomic(&here, &bytes)?;
+        } else if here.exists() {
+            std::fs::remove_file(&here).with_context(|| format!("cannot remove {}", here.display()))?;
+        }
+        Ok(())
     }
 
     pub fn config(&self) -> &Config {
@@ -327,52 +272,40 @@ impl Trainer {
         Ok(())
     }
 
-    /// Evaluate the deterministic policy on the fixed evaluation set.
-    pub fn evaluate(&mut self) -> Result<EvalReport> {
+    /// Evaluate `actor` on the evaluation set (`selection = false`) or the selection set.
+    fn evaluate_actor(&mut self, actor: &Actor, selection: bool) -> Result<EvalReport> {
         let t = Instant::now();
-        if self.eval_env.is_none() {
-            self.eval_env = Some(env::make_env(&self.cfg, self.cfg.train.backend, self.eval_set.len())?);
-        }
-        let env = self.eval_env.as_mut().context("evaluation env")?;
-        let driver = Driver::Policy { actor: self.learner.actor(), device: &self.device };
-        let report = eval::evaluate(&self.cfg, env.as_mut(), &driver, &self.eval_set)?;
+        let driver = Driver::Policy { actor, device: &self.device };
+        let (set, env) = match (&mut self.select, selection) {
+            (Some((set, env)), true) => (&*set, env.as_mut()),
+            (None, true) => anyhow::bail!("no selection set (train.select_best is off)"),
+            (_, false) => (&self.eval_set, self.eval_env.as_mut()),
+        };
+        let report = eval::evaluate(&self.cfg, env, &driver, set)?;
         self.st.times.eval += t.elapsed().as_secs_f64();
-        self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
+        if !selection {
+            self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
+        }
         Ok(report)
+    }
+
+    /// Evaluate the current deterministic policy on the fixed evaluation set.
+    pub fn evaluate(&mut self) -> Result<EvalReport> {
+        let actor = self.learner.actor().clone();
+        self.evaluate_actor(&actor, false)
     }
 
     /// Score the current policy on the selection set; keep it if it is the best so far.
     fn select(&mut self) -> Result<()> {
-        let t = Instant::now();
-        if self.select_env.is_none() {
-            self.select_env = Some(env::make_env(&self.cfg, self.cfg.train.backend, self.cfg.eval.select_episodes)?);
-        }
-        let set = EvalSet::from_config(&self.cfg, self.cfg.eval.select_episodes, self.cfg.eval.seed.wrapping_add(1));
-        let env = self.select_env.as_mut().context("selection env")?;
-        let driver = Driver::Policy { actor: self.learner.actor(), device: &self.device };
-        let r = eval::evaluate(&self.cfg, env.as_mut(), &driver, &set)?;
+        let actor = self.learner.actor().clone();
+        let r = self.evaluate_actor(&actor, true)?;
         let score = r.holdable.final_error + r.all.mean_error;
         self.st.last_select = Some(score);
         if score.is_finite() && self.st.best.is_none_or(|(b, _)| score < b) {
             self.st.best = Some((score, self.st.env_steps));
             self.export_policy(&self.dir.join(BEST_POLICY))?;
         }
-        self.st.times.eval += t.elapsed().as_secs_f64();
         Ok(())
-    }
-
-    /// Evaluate an exported policy file on the evaluation set (the selected policy at the end).
-    fn evaluate_file(&mut self, path: &Path) -> Result<EvalReport> {
-        let t = Instant::now();
-        let (actor, _) = crate::sac::Actor::load_exported(path, &self.device)?;
-        if self.eval_env.is_none() {
-            self.eval_env = Some(env::make_env(&self.cfg, self.cfg.train.backend, self.eval_set.len())?);
-        }
-        let env = self.eval_env.as_mut().context("evaluation env")?;
-        let report = eval::evaluate(&self.cfg, env.as_mut(), &Driver::Policy { actor: &actor, device: &self.device }, &self.eval_set)?;
-        self.st.times.eval += t.elapsed().as_secs_f64();
-        self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
-        Ok(report)
     }
 
     fn log_row(&mut self) -> Result<MetricsRow> {
@@ -407,7 +340,7 @@ impl Trainer {
             time_eval_s: self.st.times.eval,
             time_checkpoint_s: self.st.times.checkpoint,
         };
-        self.metrics.write(&row)?;
+        self.metrics.as_mut().context("metrics log not open")?.write(&row)?;
         self.st.last_log_wall = self.st.wall_s;
         self.st.last_log_steps = self.st.env_steps;
         self.st.last_log_updates = updates;
@@ -417,21 +350,19 @@ impl Trainer {
     /// Write a checkpoint of the whole run (learner, replay, envs, RNGs, counters).
     pub fn checkpoint(&mut self) -> Result<PathBuf> {
         let t = Instant::now();
-        self.st.rng_seed = self.rng.get_seed();
-        self.st.rng_word_pos = self.rng.get_word_pos().to_string();
-        let snap = self.env.snapshot()?;
+        self.st.keep_rng(&self.rng);
+        let env_file = EnvFile { snapshot: self.env.snapshot()?, obs: self.obs.clone(), episode_returns: self.ep_returns.clone() };
         let state_json = serde_json::to_vec_pretty(&self.st)?;
         let keep_replay = self.cfg.train.checkpoint_replay;
         let (learner, replay) = (&self.learner, &self.replay);
-        let (obs, ep_returns) = (&self.obs, &self.ep_returns);
         let best = self.dir.join(BEST_POLICY);
         let dir = checkpoint::save_checkpoint(&self.dir, self.st.env_steps, KEEP_CHECKPOINTS, |tmp| {
             learner.save(&tmp.join("learner.safetensors"))?;
             if keep_replay {
                 replay.save(&tmp.join("replay.safetensors"))?;
             }
-            save_env_file(&tmp.join("env.safetensors"), &snap, obs, ep_returns)?;
-            std::fs::write(tmp.join("trainer.json"), &state_json)?;
+            env_file.save(&tmp.join("env.safetensors"))?;
+            write_atomic(&tmp.join("trainer.json"), &state_json)?;
             if best.exists() {
                 std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
             }
@@ -443,8 +374,7 @@ impl Trainer {
 
     /// Export the actor with the metadata a user needs to run it elsewhere.
     pub fn export_policy(&self, path: &Path) -> Result<()> {
-        let meta = policy_metadata(&self.cfg);
-        checkpoint::write_atomic_with(path, |tmp| self.learner.export_actor(tmp, meta))
+        self.learner.export_actor(path, policy_metadata(&self.cfg))
     }
 
     /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
@@ -490,7 +420,8 @@ impl Trainer {
             let best_path = self.dir.join(BEST_POLICY);
             let bytes = std::fs::read(&best_path).with_context(|| format!("cannot read {}", best_path.display()))?;
             write_atomic(&policy_path, &bytes)?;
-            self.evaluate_file(&policy_path)?
+            let (actor, _) = Actor::load_exported(&policy_path, &self.device)?;
+            self.evaluate_actor(&actor, false)?
         } else {
             self.export_policy(&policy_path)?;
             self.evaluate()?
@@ -578,41 +509,10 @@ pub fn policy_metadata(cfg: &Config) -> HashMap<String, String> {
     m.insert("t_max".into(), cfg.robot.t_max.to_string());
     m.insert("t_hi".into(), cfg.robot.t_hi().to_string());
     m.insert("residual_scale".into(), cfg.task.residual_scale.to_string());
+    m.insert("obs_error_scale".into(), cfg.task.obs_error_scale.to_string());
     m.insert("activation".into(), format!("{:?}", cfg.sac.activation).to_lowercase());
     m.insert("actor_hidden".into(), format!("{:?}", cfg.sac.actor_hidden));
     m.insert("log_std_bounds".into(), format!("[{}, {}]", cfg.sac.log_std_min, cfg.sac.log_std_max));
     m.insert("config".into(), cfg.to_toml());
     m
-}
-
-fn save_env_file(path: &Path, snap: &EnvSnapshot, obs: &[f32], ep_returns: &[f64]) -> Result<()> {
-    let dev = Device::Cpu;
-    let n = snap.step.len();
-    let mut t = HashMap::new();
-    t.insert("state".to_string(), Tensor::from_slice(&snap.state, (n, 8), &dev)?);
-    t.insert("step".to_string(), Tensor::from_slice(&snap.step, n, &dev)?);
-    t.insert("episode".to_string(), Tensor::from_slice(&snap.episode, n, &dev)?);
-    let seed = [snap.seed as u32, (snap.seed >> 32) as u32];
-    t.insert("seed".to_string(), Tensor::from_slice(&seed, 2, &dev)?);
-    t.insert("obs".to_string(), Tensor::from_slice(obs, (n, OBS_DIM), &dev)?);
-    t.insert("episode_return".to_string(), Tensor::from_slice(ep_returns, n, &dev)?);
-    candle_core::safetensors::save(&t, path).with_context(|| format!("cannot write {}", path.display()))
-}
-
-fn load_env_file(path: &Path, n: usize) -> Result<(EnvSnapshot, Vec<f32>, Vec<f64>)> {
-    let t = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("cannot read {}", path.display()))?;
-    let get = |k: &str| t.get(k).with_context(|| format!("{}: no tensor `{k}`", path.display()));
-    let step = get("step")?.to_vec1::<u32>()?;
-    anyhow::ensure!(step.len() == n, "{} holds {} environments, the config {}", path.display(), step.len(), n);
-    let seed = get("seed")?.to_vec1::<u32>()?;
-    anyhow::ensure!(seed.len() == 2, "{}: seed must hold 2 words", path.display());
-    let snap = EnvSnapshot {
-        seed: seed[0] as u64 | ((seed[1] as u64) << 32),
-        state: get("state")?.flatten_all()?.to_vec1::<f64>()?,
-        step,
-        episode: get("episode")?.to_vec1::<u32>()?,
-    };
-    let obs = get("obs")?.flatten_all()?.to_vec1::<f32>()?;
-    let ret = get("episode_return")?.to_vec1::<f64>()?;
-    Ok((snap, obs, ret))
 }

@@ -19,141 +19,43 @@
 //! and the rows through a staging buffer, one `copy_buffer_to_buffer` each way, in the step's
 //! single submission. Nothing is allocated per step (`queue.write_buffer` would allocate a
 //! staging buffer per call).
+pub mod layout;
+pub mod program;
+
+pub use layout::{
+    check_limits, dispatch_size, from_gpu_state, max_envs_for_limits, to_gpu_state, GpuEnvState, GpuParams, IoLayout,
+    MAX_EPISODE_STEPS,
+};
+
 use super::dynamics::{Params, V2};
 use super::rng;
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, ACT_DIM, FLAG_TERMINATED, FLAG_TRUNCATED, OBS_DIM};
 use crate::config::{Config, ControlConfig, Observation};
-use crate::gpu::shader::{self, GpuEnvState, GpuParams, Specialisation};
 use crate::gpu::GpuContext;
+use layout::{INPUT_BYTES, SECTION_ALIGN, START_BYTES, STATE_BYTES, TENSION_BYTES};
+use program::Specialisation;
 use anyhow::{anyhow, bail, Context as _, Result};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 
-/// Bytes per environment of each binding.
-const STATE_BYTES: u64 = std::mem::size_of::<GpuEnvState>() as u64;
-const INPUT_BYTES: u64 = (ACT_DIM * 4) as u64;
-const TENSION_BYTES: u64 = (ACT_DIM * 4) as u64;
-const START_BYTES: u64 = 8;
-/// Section alignment inside the io buffer (>= every adapter's storage offset alignment).
-const SECTION_ALIGN: u64 = 256;
-
 const DONE: u32 = FLAG_TERMINATED | FLAG_TRUNCATED;
-
-fn align_up(x: u64, a: u64) -> u64 {
-    x.div_ceil(a) * a
-}
-
-/// Byte offsets of the sections of the io buffer for `n` environments.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct IoLayout {
-    pub n: u64,
-    pub states: u64,
-    pub tension: u64,
-    pub total: u64,
-}
-
-impl IoLayout {
-    pub fn new(n: u64, align: u64) -> Self {
-        let states = 0;
-        let tension = align_up(states + STATE_BYTES * n, align);
-        let total = align_up(tension + TENSION_BYTES * n, align);
-        Self { n, states, tension, total }
-    }
-    pub fn states_end(&self) -> u64 {
-        self.states + STATE_BYTES * self.n
-    }
-    /// End of what every step reads back: the rows (state, flags, reward, error).
-    pub fn main_end(&self) -> u64 {
-        self.states_end()
-    }
-    /// End of what a recording step reads back (tension too).
-    pub fn tension_end(&self) -> u64 {
-        self.tension + TENSION_BYTES * self.n
-    }
-}
 
 /// Knobs of a `GpuEnv` that are not physics.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct GpuEnvOptions {
     /// Invocations per workgroup (the WGSL `override WG`); 64 unless tuned.
     pub workgroup_size: u32,
+    /// Extra WGSL `(file name, source)` appended to the program, whose entry points
+    /// [`GpuEnv::dispatch_extra`] runs on the env's buffers (benchmark and test kernels, e.g.
+    /// `shaders/bench.wgsl`). None in production.
+    pub extra_wgsl: Option<(&'static str, &'static str)>,
 }
 
 impl Default for GpuEnvOptions {
     fn default() -> Self {
-        Self { workgroup_size: shader::WORKGROUP_SIZE }
+        Self { workgroup_size: program::WORKGROUP_SIZE, extra_wgsl: None }
     }
-}
-
-/// Workgroup counts (x, y) covering `invocations`, 2-D when one dimension is not enough.
-pub fn dispatch_size(invocations: u64, wg: u32, max_per_dim: u32) -> Option<(u32, u32)> {
-    let groups = invocations.div_ceil(wg as u64).max(1);
-    let max = max_per_dim as u64;
-    if groups <= max {
-        return Some((groups as u32, 1));
-    }
-    let y = groups.div_ceil(max);
-    let x = groups.div_ceil(y);
-    (y <= max).then_some((x as u32, y as u32))
-}
-
-/// Why `n` environments cannot be served under `limits`, if they cannot.
-fn check_limits(n: u64, limits: &wgpu::Limits, wg: u32) -> std::result::Result<(), String> {
-    let max_bind = limits.max_storage_buffer_binding_size;
-    let bindings = [
-        ("state", STATE_BYTES * n),
-        ("input", INPUT_BYTES * n),
-        ("tension", TENSION_BYTES * n),
-        ("episode start", START_BYTES * n),
-    ];
-    for (what, bytes) in bindings {
-        if bytes > max_bind {
-            return Err(format!(
-                "the {what} binding needs {bytes} bytes, above max_storage_buffer_binding_size = {max_bind}"
-            ));
-        }
-    }
-    let io = IoLayout::new(n, SECTION_ALIGN).total;
-    if io > limits.max_buffer_size {
-        return Err(format!("the io buffer needs {io} bytes, above max_buffer_size = {}", limits.max_buffer_size));
-    }
-    if limits.max_storage_buffers_per_shader_stage < shader::STORAGE_BINDINGS {
-        return Err(format!(
-            "the kernels bind {} storage buffers, above max_storage_buffers_per_shader_stage = {}",
-            shader::STORAGE_BINDINGS,
-            limits.max_storage_buffers_per_shader_stage
-        ));
-    }
-    if wg > limits.max_compute_invocations_per_workgroup || wg > limits.max_compute_workgroup_size_x {
-        return Err(format!(
-            "workgroup size {wg} above max_compute_invocations_per_workgroup = {} / max_compute_workgroup_size_x = {}",
-            limits.max_compute_invocations_per_workgroup, limits.max_compute_workgroup_size_x
-        ));
-    }
-    // u32 indices (2n + 1 for the vec2 arrays), 2-D dispatch.
-    if 2 * n + 1 > u32::MAX as u64 || dispatch_size(n, wg, limits.max_compute_workgroups_per_dimension).is_none() {
-        return Err(format!("{n} environments exceed the dispatch grid (u32 indices, 2-D workgroups)"));
-    }
-    Ok(())
-}
-
-/// The largest number of environments a `GpuEnv` serves under `limits` (default workgroup size).
-pub fn max_envs_for_limits(limits: &wgpu::Limits) -> usize {
-    let wg = shader::WORKGROUP_SIZE.min(limits.max_compute_invocations_per_workgroup).max(1);
-    if check_limits(1, limits, wg).is_err() {
-        return 0;
-    }
-    let (mut lo, mut hi) = (1u64, u32::MAX as u64);
-    while lo < hi {
-        let mid = lo + (hi - lo + 1) / 2;
-        if check_limits(mid, limits, wg).is_ok() {
-            lo = mid;
-        } else {
-            hi = mid - 1;
-        }
-    }
-    lo as usize
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -164,8 +66,8 @@ enum Kernel {
     ResetDone,
     Reset,
     Starts,
-    Bench,
-    Rng,
+    /// An entry point of `GpuEnvOptions::extra_wgsl`.
+    Extra(&'static str),
 }
 
 impl Kernel {
@@ -174,19 +76,18 @@ impl Kernel {
     }
     fn entry(self) -> &'static str {
         match self {
-            Kernel::StepActions | Kernel::StepTensions | Kernel::StepPd => shader::ENTRY_STEP,
-            Kernel::ResetDone => shader::ENTRY_RESET_DONE,
-            Kernel::Reset => shader::ENTRY_RESET,
-            Kernel::Starts => shader::ENTRY_STARTS,
-            Kernel::Bench => shader::ENTRY_BENCH,
-            Kernel::Rng => shader::ENTRY_RNG,
+            Kernel::StepActions | Kernel::StepTensions | Kernel::StepPd => program::ENTRY_STEP,
+            Kernel::ResetDone => program::ENTRY_RESET_DONE,
+            Kernel::Reset => program::ENTRY_RESET,
+            Kernel::Starts => program::ENTRY_STARTS,
+            Kernel::Extra(entry) => entry,
         }
     }
     fn input_mode(self) -> u32 {
         match self {
-            Kernel::StepTensions => shader::INPUT_TENSIONS,
-            Kernel::StepPd => shader::INPUT_PD,
-            _ => shader::INPUT_ACTIONS,
+            Kernel::StepTensions => program::INPUT_TENSIONS,
+            Kernel::StepPd => program::INPUT_PD,
+            _ => program::INPUT_ACTIONS,
         }
     }
     fn label(self) -> &'static str {
@@ -197,8 +98,7 @@ impl Kernel {
             Kernel::ResetDone => "cspr auto-reset",
             Kernel::Reset => "cspr reset",
             Kernel::Starts => "cspr episode starts",
-            Kernel::Bench => "cspr bench step loop",
-            Kernel::Rng => "cspr rng draws",
+            Kernel::Extra(entry) => entry,
         }
     }
 }
@@ -221,7 +121,7 @@ struct OutRows<'a> {
 fn unpack_rows(st: &[GpuEnvState], out: OutRows<'_>, obs_mode: Observation, gp: &GpuParams) -> bool {
     let mut any_done = false;
     for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
-        row.copy_from_slice(&shader::observe(s, obs_mode, gp));
+        row.copy_from_slice(&layout::observe(s, obs_mode, gp));
         out.reward[i] = s.reward;
         out.error[i] = s.error;
         let flags = s.flags();
@@ -315,11 +215,11 @@ impl GpuEnv {
         let groups = dispatch_size(n, wg, limits.max_compute_workgroups_per_dimension)
             .ok_or_else(|| anyhow!("{num_envs} environments exceed the dispatch grid of {adapter}"))?;
         let prm = Params::from_config(cfg);
-        if prm.episode_steps > shader::MAX_EPISODE_STEPS {
+        if prm.episode_steps > MAX_EPISODE_STEPS {
             bail!(
                 "task.episode_steps = {} is above the gpu backend's {} (its step counter shares a word with the flags)",
                 prm.episode_steps,
-                shader::MAX_EPISODE_STEPS
+                MAX_EPISODE_STEPS
             );
         }
         let mut gp = GpuParams::new(&prm, num_envs as u32);
@@ -394,7 +294,7 @@ impl GpuEnv {
                 label: Some("cspr env bind group layout"),
                 entries: &[
                     wgpu::BindGroupLayoutEntry {
-                        binding: shader::BINDING_PARAMS,
+                        binding: program::BINDING_PARAMS,
                         visibility: wgpu::ShaderStages::COMPUTE,
                         ty: wgpu::BindingType::Buffer {
                             ty: wgpu::BufferBindingType::Uniform,
@@ -403,10 +303,10 @@ impl GpuEnv {
                         },
                         count: None,
                     },
-                    storage(shader::BINDING_STATES, false),
-                    storage(shader::BINDING_INPUTS, true),
-                    storage(shader::BINDING_TENSION, false),
-                    storage(shader::BINDING_STARTS, false),
+                    storage(program::BINDING_STATES, false),
+                    storage(program::BINDING_INPUTS, true),
+                    storage(program::BINDING_TENSION, false),
+                    storage(program::BINDING_STARTS, false),
                 ],
             });
             let section = |offset: u64, size: u64| {
@@ -420,11 +320,11 @@ impl GpuEnv {
                 label: Some("cspr env bind group"),
                 layout: &bgl,
                 entries: &[
-                    entry(shader::BINDING_PARAMS, params_buf.as_entire_binding()),
-                    entry(shader::BINDING_STATES, section(layout.states, STATE_BYTES * n)),
-                    entry(shader::BINDING_INPUTS, input_buf.as_entire_binding()),
-                    entry(shader::BINDING_TENSION, section(layout.tension, TENSION_BYTES * n)),
-                    entry(shader::BINDING_STARTS, starts_buf.as_entire_binding()),
+                    entry(program::BINDING_PARAMS, params_buf.as_entire_binding()),
+                    entry(program::BINDING_STATES, section(layout.states, STATE_BYTES * n)),
+                    entry(program::BINDING_INPUTS, input_buf.as_entire_binding()),
+                    entry(program::BINDING_TENSION, section(layout.tension, TENSION_BYTES * n)),
+                    entry(program::BINDING_STARTS, starts_buf.as_entire_binding()),
                 ],
             });
             let pipeline_layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -435,7 +335,7 @@ impl GpuEnv {
             (params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout)
         })?;
         let (params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout) = created;
-        let source = shader::shader_source();
+        let source = program::shader_source(opts.extra_wgsl);
         let module = ctx.validated("compiling shaders/{rng,physics,control,step}.wgsl", || {
             dev.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("cspr env shaders"),
@@ -465,7 +365,7 @@ impl GpuEnv {
             out,
             seed: 0,
             record_tension: false,
-            pd_reference: shader::reference_constant(cfg.control.reference),
+            pd_reference: program::reference_constant(cfg.control.reference),
         };
         env.reset(0)?;
         Ok(env)
@@ -507,7 +407,7 @@ impl GpuEnv {
     fn pipeline(&mut self, k: Kernel) -> Result<&wgpu::ComputePipeline> {
         let key = (k, self.specialisation(k));
         if !self.pipelines.contains_key(&key) {
-            let consts = shader::override_constants(&self.prm, key.1);
+            let consts = program::override_constants(&self.prm, key.1);
             let ctx = self.ctx.clone();
             let (module, layout) = (&self.module, &self.pipeline_layout);
             let p = ctx.validated(&format!("creating the pipeline `{}` ({})", k.label(), k.entry()), || {
@@ -633,18 +533,27 @@ impl GpuEnv {
     /// Dispatch `k` once over all environments, then read back the states and build all
     /// observations.
     fn dispatch_and_observe(&mut self, k: Kernel) -> Result<Vec<f32>> {
+        self.ctx.clone().scoped(k.label(), || self.dispatch_and_observe_unscoped(k))
+    }
+
+    fn dispatch_and_observe_unscoped(&mut self, k: Kernel) -> Result<Vec<f32>> {
         self.flush_params();
         let mut enc = self.encoder(k.label());
         self.encode(&mut enc, k, self.n as u64, 1)?;
         let (obs_mode, gp) = (self.prm.observation, self.gp);
         self.submit_and_read(enc, self.states_range(), |b| {
-            with_states(b, |st| st.iter().flat_map(|s| shader::observe(s, obs_mode, &gp)).collect())
+            with_states(b, |st| st.iter().flat_map(|s| layout::observe(s, obs_mode, &gp)).collect())
         })
     }
 
     /// One step with kernel `k` on `inputs` (none for the PD controller), read back into
     /// `self.out`.
     fn run_step(&mut self, k: Kernel, inputs: Option<&[f32]>) -> Result<&StepOutput> {
+        self.ctx.clone().scoped(k.label(), || self.run_step_unscoped(k, inputs))?;
+        Ok(&self.out)
+    }
+
+    fn run_step_unscoped(&mut self, k: Kernel, inputs: Option<&[f32]>) -> Result<()> {
         self.flush_params();
         let n = self.n;
         let mut enc = self.encoder("cspr step");
@@ -667,7 +576,7 @@ impl GpuEnv {
         });
         let res = res.and_then(|any_done| if any_done { self.auto_reset(&mut out) } else { Ok(()) });
         self.out = out;
-        res.map(|_| &self.out)
+        res
     }
 
     /// Reset the environments whose episode ended (flags in `out`) and put their new
@@ -680,7 +589,7 @@ impl GpuEnv {
             with_states(b, |st| {
                 for (i, f) in out.flags.iter().enumerate() {
                     if f & DONE != 0 {
-                        out.obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&shader::observe(&st[i], obs_mode, &gp));
+                        out.obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&layout::observe(&st[i], obs_mode, &gp));
                     }
                 }
             })
@@ -717,8 +626,10 @@ impl GpuEnv {
 
     /// The f32 state of every environment as stored on the device.
     pub fn read_states(&mut self) -> Result<Vec<GpuEnvState>> {
-        let enc = self.encoder("cspr read states");
-        self.submit_and_read(enc, self.states_range(), bytemuck::pod_collect_to_vec::<u8, GpuEnvState>)
+        self.ctx.clone().scoped("reading the env states", || {
+            let enc = self.encoder("cspr read states");
+            self.submit_and_read(enc, self.states_range(), bytemuck::pod_collect_to_vec::<u8, GpuEnvState>)
+        })
     }
 
     /// Overwrite every environment's f32 state (tests, restore); returns the observations.
@@ -727,74 +638,37 @@ impl GpuEnv {
         if states.len() != self.n {
             bail!("write_states needs {} states, got {}", self.n, states.len());
         }
-        self.ctx.queue.write_buffer(&self.io_buf, self.layout.states, bytemuck::cast_slice(states));
-        self.dispatch_and_observe(Kernel::Starts)
+        self.ctx.clone().scoped("writing the env states", || {
+            self.ctx.queue.write_buffer(&self.io_buf, self.layout.states, bytemuck::cast_slice(states));
+            self.dispatch_and_observe_unscoped(Kernel::Starts)
+        })
     }
 
-    /// Draws `draw_u32(seed, env, episode, k)` computed on the device for every env and
-    /// k = 0..4, in that order (tests hold them against `env::rng`). The env's state is kept.
-    pub fn rng_draws(&mut self, seed: u64, episode: u32) -> Result<Vec<u32>> {
-        let keep = self.read_states()?;
-        let saved = self.gp;
-        self.gp.set_seed(seed);
-        self.gp.aux = episode;
+    /// Runs entry point `entry` of `GpuEnvOptions::extra_wgsl` over all environments,
+    /// `dispatches` times in one submission, with the uniform's `aux` word set to `aux` (and
+    /// restored after); waits for the device. Benchmark and test kernels use this; the production
+    /// program has none.
+    pub fn dispatch_extra(&mut self, entry: &'static str, aux: u32, dispatches: u32) -> Result<()> {
+        let saved = self.gp.aux;
+        self.gp.aux = aux;
         self.params_dirty = true;
-        self.flush_params();
-        let n = self.n as u64;
-        let mut enc = self.encoder("cspr rng draws");
-        let range = self.states_range();
-        let r = self.encode(&mut enc, Kernel::Rng, n, 1).and_then(|_| {
-            self.submit_and_read(enc, range, |b| {
-                with_states(b, |st| {
-                    st.iter().flat_map(|s| [s.target[0].to_bits(), s.target[1].to_bits(), s.step_flags, s.episode]).collect()
-                })
-            })
+        let r = self.ctx.clone().scoped(&format!("the extra kernel `{entry}`"), || {
+            self.flush_params();
+            let mut enc = self.encoder(entry);
+            self.encode(&mut enc, Kernel::Extra(entry), self.n as u64, dispatches)?;
+            let idx = self.ctx.queue.submit([enc.finish()]);
+            self.ctx.wait_for(idx)
         });
-        self.gp = saved;
+        self.gp.aux = saved;
         self.params_dirty = true;
-        self.ctx.queue.write_buffer(&self.io_buf, self.layout.states, bytemuck::cast_slice(&keep));
         r
     }
 
-    /// Benchmark entry: `steps` steps of every environment with actions generated on the
-    /// device (`bench_action` in step.wgsl), `steps_per_dispatch` steps per invocation with the
-    /// state in registers, all dispatches in one submission per chunk size, nothing read back;
-    /// waits for the device at the end. Full step semantics (walls, reward, auto-reset). The
-    /// step outputs on the device hold the sums of the last dispatch afterwards.
-    pub fn step_kernel_only(&mut self, steps: u32, steps_per_dispatch: u32) -> Result<()> {
-        let k = steps_per_dispatch.clamp(1, steps.max(1));
-        let full = steps / k;
-        let rem = steps % k;
-        let saved = self.gp.aux;
-        let mut last = None;
-        for (count, per) in [(full, k), (u32::from(rem > 0), rem)] {
-            if count == 0 {
-                continue;
-            }
-            self.gp.aux = per;
-            self.params_dirty = true;
-            self.flush_params();
-            let mut enc = self.encoder("cspr bench steps");
-            self.encode(&mut enc, Kernel::Bench, self.n as u64, count)?;
-            last = Some(self.ctx.queue.submit([enc.finish()]));
-        }
-        self.gp.aux = saved;
+    /// Sets the uniform's seed (for extra kernels that read it); the env's own seed, used by
+    /// auto-resets, is restored by the next `reset` or `restore`.
+    pub fn set_uniform_seed(&mut self, seed: u64) {
+        self.gp.set_seed(seed);
         self.params_dirty = true;
-        if let Some(idx) = last {
-            self.ctx.wait_for(idx)?;
-        }
-        self.ctx.check_errors()
-    }
-
-    /// Benchmark entry: `steps` dispatches of the per-step kernel (`step_main` on the actions in
-    /// the input buffer, no auto-reset), one submission, nothing read back; waits at the end.
-    pub fn step_dispatch_only(&mut self, steps: u32) -> Result<()> {
-        self.flush_params();
-        let mut enc = self.encoder("cspr step dispatches");
-        self.encode(&mut enc, Kernel::StepActions, self.n as u64, steps)?;
-        let idx = self.ctx.queue.submit([enc.finish()]);
-        self.ctx.wait_for(idx)?;
-        self.ctx.check_errors()
     }
 
     /// The outputs of the last step.
@@ -841,7 +715,7 @@ impl BatchedEnv for GpuEnv {
     }
 
     fn step_pd(&mut self, ctrl: &ControlConfig) -> Result<&StepOutput> {
-        self.pd_reference = shader::reference_constant(ctrl.reference);
+        self.pd_reference = program::reference_constant(ctrl.reference);
         let mut gp = self.gp;
         gp.set_control(ctrl);
         if gp != self.gp {
@@ -878,8 +752,8 @@ impl BatchedEnv for GpuEnv {
         if snap.state.len() != n * 8 || snap.step.len() != n || snap.episode.len() != n {
             bail!("snapshot holds {} environments, this env has {n}", snap.step.len());
         }
-        if let Some(s) = snap.step.iter().find(|&&s| s > shader::MAX_EPISODE_STEPS) {
-            bail!("snapshot step counter {s} above the gpu backend's {}", shader::MAX_EPISODE_STEPS);
+        if let Some(s) = snap.step.iter().find(|&&s| s > MAX_EPISODE_STEPS) {
+            bail!("snapshot step counter {s} above the gpu backend's {}", MAX_EPISODE_STEPS);
         }
         self.seed = snap.seed;
         self.gp.set_seed(snap.seed);
@@ -904,35 +778,3 @@ impl BatchedEnv for GpuEnv {
     }
 }
 
-/// An f64 reference state rounded to the device's f32 state.
-pub fn to_gpu_state(s: &super::dynamics::EnvState) -> GpuEnvState {
-    let f = |v: V2| [v.x as f32, v.y as f32];
-    GpuEnvState {
-        p: f(s.p),
-        v: f(s.v),
-        target: f(s.target),
-        step_flags: s.step & shader::MAX_EPISODE_STEPS,
-        episode: s.episode,
-        a: f(s.a),
-        reward: 0.0,
-        error: 0.0,
-    }
-}
-
-/// A device state widened to the f64 reference state (exact).
-pub fn from_gpu_state(s: &GpuEnvState) -> super::dynamics::EnvState {
-    let w = |v: [f32; 2]| V2::new(v[0] as f64, v[1] as f64);
-    super::dynamics::EnvState {
-        p: w(s.p),
-        v: w(s.v),
-        a: w(s.a),
-        target: w(s.target),
-        step: s.step(),
-        episode: s.episode,
-    }
-}
-
-/// The observation the gpu backend reports for a device state (`shader::observe`).
-pub fn observe_state(s: &GpuEnvState, observation: Observation, gp: &GpuParams) -> [f32; OBS_DIM] {
-    shader::observe(s, observation, gp)
-}

@@ -18,6 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use super::process_cpu_ns;
 use crate::replay::ReplayBuffer;
 use crate::sac::{Learner, SacConfig};
 
@@ -52,17 +53,6 @@ pub struct SacBenchResult {
     pub matmul_gflops_per_cpu_s: Option<f64>,
 }
 
-/// Nanoseconds all threads of this process have run on a CPU (Linux schedstat), if available.
-pub fn process_cpu_ns() -> Option<u64> {
-    let mut total = 0u64;
-    for e in std::fs::read_dir("/proc/self/task").ok()? {
-        let p = e.ok()?.path().join("schedstat");
-        let s = std::fs::read_to_string(p).ok()?;
-        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
-    }
-    Some(total)
-}
-
 /// Wall seconds and on-CPU seconds (if known) of `f`.
 fn timed<T>(device: &Device, f: impl FnOnce() -> Result<T>) -> Result<(T, f64, Option<f64>)> {
     let c0 = process_cpu_ns();
@@ -75,14 +65,6 @@ fn timed<T>(device: &Device, f: impl FnOnce() -> Result<T>) -> Result<(T, f64, O
         _ => None,
     };
     Ok((r, wall, cpu))
-}
-
-pub fn device_name(device: &Device) -> &'static str {
-    match device {
-        Device::Cpu => "cpu",
-        Device::Cuda(_) => "cuda",
-        Device::Metal(_) => "metal",
-    }
 }
 
 /// A learner and a replay buffer (100k random transitions, or `batch` if more) ready to bench.
@@ -210,7 +192,7 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
         let gflops = flops * ups / 1e9;
         let (ceiling, ceiling_cpu) = (c_flops / c_wall / 1e9, c_cpu.map(|c| c_flops / c / 1e9));
         let r = SacBenchResult {
-            device: device_name(device).to_string(),
+            device: crate::device::name(device).to_string(),
             threads,
             batch: b,
             updates,

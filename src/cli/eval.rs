@@ -1,0 +1,62 @@
+//! `cspr eval`: a policy or the PD controller on the fixed, seeded evaluation set.
+use super::{BackendArg, ConfigArgs, Controller};
+use crate::config::{Backend, ConfigError};
+use crate::eval::{self, Driver, EvalSet};
+use crate::policy::Policy;
+use anyhow::{bail, Context, Result};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub(super) struct Args {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    /// Exported policy (policy.safetensors); its config is used unless --config is given.
+    #[arg(long, conflicts_with = "controller")]
+    policy: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    controller: Option<Controller>,
+    /// Number of start/target pairs (default: eval.episodes).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Seed of the evaluation set (default: eval.seed).
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Write eval.json and eval_steps.csv (mean error at every step) into this directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub(super) fn run(a: Args) -> Result<()> {
+    let device = candle_core::Device::Cpu;
+    let policy = a.policy.as_deref().map(|p| Policy::load(p, &device)).transpose()?;
+    let cfg = a.cfg.for_policy(policy.as_ref())?;
+    let episodes = a.episodes.unwrap_or(cfg.eval.episodes);
+    if episodes == 0 {
+        return Err(ConfigError::new("--episodes", "must be at least 1").into());
+    }
+    let set = EvalSet::from_config(&cfg, episodes, a.seed.unwrap_or(cfg.eval.seed));
+    let backend = a.backend.map(Backend::from).unwrap_or(cfg.train.backend);
+    let mut env = crate::env::make_env(&cfg, backend, episodes)?;
+    let driver = match (&policy, a.controller) {
+        (Some(p), _) => Driver::Policy { actor: &p.actor, device: &device },
+        (None, Some(Controller::Pd)) => Driver::Pd(&cfg.control),
+        (None, None) => bail!("eval needs --policy FILE or --controller pd"),
+    };
+    let report = eval::evaluate(&cfg, env.as_mut(), &driver, &set)?;
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        crate::io::write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+        eval::write_per_step_csv(&report, &dir.join("eval_steps.csv"))?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", eval::format_report(&report));
+    }
+    Ok(())
+}

@@ -1,0 +1,67 @@
+//! The policy network: an [`Mlp`] with one member whose last layer emits `[mean | log_std]` of
+//! a diagonal Gaussian (both heads in one matmul), squashed by tanh (the paper's eq. 9).
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+
+use super::distribution::SquashedGaussian;
+use super::kernels::Kernels;
+use super::mlp::Mlp;
+use crate::config::SacConfig;
+use anyhow::ensure;
+
+/// The policy network: an MLP giving `[mean | log_std]` of a diagonal Gaussian whose sample is
+/// squashed by tanh (the paper's eq. 9). `log_std` is clamped to `[log_std_min, log_std_max]`.
+#[derive(Debug, Clone)]
+pub struct Actor {
+    pub(crate) mlp: Mlp,
+    pub(crate) act_dim: usize,
+    pub(crate) log_std_min: f64,
+    pub(crate) log_std_max: f64,
+}
+impl Actor {
+    /// The actor of `cfg` (`[obs_dim, actor_hidden.., 2 act_dim]`), parameters from `vb`.
+    pub fn new(vb: &VarBuilder, obs_dim: usize, act_dim: usize, cfg: &SacConfig, kernels: Kernels) -> anyhow::Result<Self> {
+        let mut sizes = vec![obs_dim];
+        sizes.extend(&cfg.actor_hidden);
+        sizes.push(2 * act_dim);
+        let mlp = Mlp::new(vb, &sizes, 1, cfg.activation, kernels)?;
+        Self::from_mlp(mlp, act_dim, cfg.log_std_min, cfg.log_std_max)
+    }
+
+    /// An actor from an MLP with one member and `2 * act_dim` outputs.
+    pub fn from_mlp(mlp: Mlp, act_dim: usize, log_std_min: f64, log_std_max: f64) -> anyhow::Result<Self> {
+        ensure!(mlp.members == 1, "an actor is a single network");
+        let out = *mlp.sizes().last().unwrap_or(&0);
+        ensure!(out == 2 * act_dim, "actor outputs {out} values, expected 2 * act_dim = {}", 2 * act_dim);
+        ensure!(log_std_min < log_std_max, "log_std_min {log_std_min} must be below log_std_max {log_std_max}");
+        Ok(Self { mlp, act_dim, log_std_min, log_std_max })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.mlp.sizes()[0]
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    pub fn mlp(&self) -> &Mlp {
+        &self.mlp
+    }
+
+    /// `[B, 2 * act_dim]`: `[mean | unclamped log_std]`.
+    pub fn head(&self, obs: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(self.mlp.forward(obs)?.squeeze(0)?)
+    }
+
+    /// The action distribution at `obs`.
+    pub fn distribution(&self, obs: &Tensor) -> anyhow::Result<SquashedGaussian> {
+        SquashedGaussian::with_kernels(&self.head(obs)?, self.act_dim, self.log_std_min, self.log_std_max, self.mlp.kernels)
+    }
+
+    /// `tanh(mean)`, `[B, act_dim]`, in `[-1, 1]`.
+    pub fn deterministic(&self, obs: &Tensor) -> anyhow::Result<Tensor> {
+        let head = self.head(obs)?;
+        Ok(head.narrow(1, 0, self.act_dim)?.tanh()?)
+    }
+}

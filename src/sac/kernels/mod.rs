@@ -1,0 +1,205 @@
+//! The numerical kernels every part of the learner uses (a leaf: it uses nothing of `sac`):
+//! matrix products, the element-wise passes of the networks (bias + activation and its
+//! backward, column sums), finiteness checks; in two implementations, [`Kernels::CpuFused`]
+//! (fused loops over CPU storage, `cpu.rs`, and `gemm` called directly, single-threaded, so that
+//! the learner decides how work is spread over the cores) and [`Kernels::Generic`] (stock candle
+//! ops, any device: the path CUDA takes). Tests run both on the CPU and compare them.
+use std::cell::RefCell;
+
+use anyhow::bail;
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::Activation;
+
+pub(crate) mod cpu;
+
+/// Layer 0 with at most this many inputs runs as a fused CPU loop ([`Kernels::CpuFused`]).
+pub const SMALL_FAN_IN: usize = 32;
+
+/// How the element-wise parts of the networks, the optimizer and the target update are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernels {
+    /// Fused in-place loops over the CPU storage (f32, contiguous). CPU only.
+    CpuFused,
+    /// Stock candle tensor ops, any device and float dtype.
+    Generic,
+}
+
+impl Kernels {
+    /// The kernels for `device`: fused on the CPU unless `force_generic`.
+    pub fn for_device(device: &Device, force_generic: bool) -> Self {
+        if device.is_cpu() && !force_generic {
+            Kernels::CpuFused
+        } else {
+            Kernels::Generic
+        }
+    }
+}
+
+pub(crate) fn contiguous(t: &Tensor) -> candle_core::Result<Tensor> {
+    if t.is_contiguous() {
+        Ok(t.clone())
+    } else {
+        t.contiguous()
+    }
+}
+
+/// `a @ b` for `a: [E, M, K]` and `b: [E, K, N]` (or both 2-D), any strides (transposed and
+/// broadcast views included): `[E, M, N]` (or `[M, N]`). On the CPU ([`Kernels::CpuFused`]) one
+/// single-threaded `gemm` call per member on candle's storage, so that the learner alone decides
+/// how an update is spread over threads (candle's own matmul would start its thread pool inside
+/// each of ours); the same arithmetic as candle's matmul with one thread, hence the same bits.
+pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels) -> anyhow::Result<Tensor> {
+    if k == Kernels::Generic || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+        return Ok(a.matmul(b)?);
+    }
+    let (ad, bd) = (a.dims(), b.dims());
+    let rank = ad.len();
+    anyhow::ensure!(
+        (rank == 2 || rank == 3) && bd.len() == rank && ad[rank - 1] == bd[rank - 2] && ad[..rank - 2] == bd[..rank - 2],
+        "matmul of shapes {ad:?} and {bd:?}"
+    );
+    let members = if rank == 3 { ad[0] } else { 1 };
+    let (m, kk, n) = (ad[rank - 2], ad[rank - 1], bd[rank - 1]);
+    let mut out = vec![0f32; members * m * n];
+    {
+        let (sa, la) = a.storage_and_layout();
+        let (sb, lb) = b.storage_and_layout();
+        let av = cpu::storage_all(&sa, "matmul lhs")?;
+        let bv = cpu::storage_all(&sb, "matmul rhs")?;
+        let (sta, stb) = (la.stride(), lb.stride());
+        let batch = |st: &[usize]| if rank == 3 { st[0] } else { 0 };
+        let (a_e, a_r, a_c) = (batch(sta), sta[rank - 2], sta[rank - 1]);
+        let (b_e, b_r, b_c) = (batch(stb), stb[rank - 2], stb[rank - 1]);
+        // Every element either operand can reach must lie inside its storage.
+        let last = |off: usize, e: usize, r: usize, c: usize, rows: usize, cols: usize| {
+            off + members.saturating_sub(1) * e + rows.saturating_sub(1) * r + cols.saturating_sub(1) * c
+        };
+        if m * n * kk > 0 {
+            anyhow::ensure!(last(la.start_offset(), a_e, a_r, a_c, m, kk) < av.len(), "matmul lhs view outside its storage");
+            anyhow::ensure!(last(lb.start_offset(), b_e, b_r, b_c, kk, n) < bv.len(), "matmul rhs view outside its storage");
+        }
+        for e in 0..members {
+            if m * n * kk == 0 {
+                continue;
+            }
+            let dst = &mut out[e * m * n..(e + 1) * m * n];
+            // SAFETY: the bounds of both views were checked above; `dst` holds m * n values,
+            // row-major (column stride 1, row stride n); gemm reads and writes nothing else.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    kk,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    av.as_ptr().add(la.start_offset() + e * a_e),
+                    a_c as isize,
+                    a_r as isize,
+                    bv.as_ptr().add(lb.start_offset() + e * b_e),
+                    b_c as isize,
+                    b_r as isize,
+                    0.0f32,
+                    1.0f32,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        }
+    }
+    let shape: Vec<usize> = if rank == 3 { vec![members, m, n] } else { vec![m, n] };
+    Ok(Tensor::from_vec(out, shape, a.device())?)
+}
+
+/// `act(z + bias)`; `z: [E, B, n]` (consumed: on the CPU it is overwritten), `bias: [E, 1, n]`.
+pub(crate) fn bias_act(z: Tensor, bias: &Tensor, act: Option<Activation>, k: Kernels) -> anyhow::Result<Tensor> {
+    match k {
+        Kernels::CpuFused => {
+            z.inplace_op2(bias, &cpu::BiasAct { act })?;
+            Ok(z)
+        }
+        Kernels::Generic => {
+            let y = z.broadcast_add(bias)?;
+            Ok(match act {
+                None => y,
+                Some(Activation::Relu) => y.relu()?,
+                Some(Activation::Tanh) => y.tanh()?,
+            })
+        }
+    }
+}
+
+/// Through `h = act(z)`: returns `dz = dh * act'(z)` (computed from `h`) and, if `bias_grad`,
+/// its sum over the batch, `[E, 1, n]`. `dh` is consumed (overwritten on the CPU).
+pub(crate) fn act_backward(
+    dh: Tensor,
+    h: &Tensor,
+    act: Activation,
+    bias_grad: bool,
+    k: Kernels,
+) -> anyhow::Result<(Tensor, Option<Tensor>)> {
+    match k {
+        Kernels::CpuFused => {
+            let (e, _, n) = dh.dims3()?;
+            let op = cpu::ActBackward { act, sums: RefCell::new(if bias_grad { vec![0.0; e * n] } else { Vec::new() }) };
+            let h = if h.is_contiguous() { h.clone() } else { h.contiguous()? };
+            dh.inplace_op2(&h, &op)?;
+            let db = if bias_grad {
+                Some(Tensor::from_vec(op.sums.into_inner(), (e, 1, n), dh.device())?)
+            } else {
+                None
+            };
+            Ok((dh, db))
+        }
+        Kernels::Generic => {
+            let dz = match act {
+                Activation::Relu => (&dh * h.gt(0f64)?.to_dtype(dh.dtype())?)?,
+                Activation::Tanh => (&dh * h.sqr()?.affine(-1.0, 1.0)?)?,
+            };
+            let db = if bias_grad { Some(dz.sum_keepdim(1)?) } else { None };
+            Ok((dz, db))
+        }
+    }
+}
+
+/// Sum over the batch axis: `[E, B, n]` to `[E, 1, n]`.
+pub(crate) fn col_sum(t: &Tensor, k: Kernels) -> anyhow::Result<Tensor> {
+    match k {
+        Kernels::CpuFused => {
+            let (e, b, n) = t.dims3()?;
+            let t = if t.is_contiguous() { t.clone() } else { t.contiguous()? };
+            let sums = cpu::with_f32(&t, |s| {
+                let mut out = vec![0.0f32; e * n];
+                cpu::col_sum_slice(s, &mut out, b, n);
+                out
+            })?;
+            Ok(Tensor::from_vec(sums, (e, 1, n), t.device())?)
+        }
+        Kernels::Generic => Ok(t.sum_keepdim(1)?),
+    }
+}
+
+/// Errors (naming `what`) unless every element of every tensor is finite.
+pub(crate) fn ensure_finite(tensors: &[Tensor], what: &str, k: Kernels) -> anyhow::Result<()> {
+    for (i, t) in tensors.iter().enumerate() {
+        let finite = match (k, t.dtype()) {
+            (Kernels::CpuFused, DType::F32) => {
+                let t = if t.is_contiguous() { t.clone() } else { t.contiguous()? };
+                cpu::with_f32(&t, cpu::all_finite)?
+            }
+            _ => {
+                // x * 0 is NaN exactly where x is NaN or infinite.
+                let s = t.affine(0.0, 0.0)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+                s.is_finite()
+            }
+        };
+        if !finite {
+            bail!("non-finite value in {what} (tensor {i}, shape {:?})", t.dims());
+        }
+    }
+    Ok(())
+}

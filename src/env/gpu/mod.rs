@@ -21,6 +21,8 @@
 //! staging buffer per call).
 pub mod layout;
 pub mod program;
+mod resources;
+mod transfer;
 
 pub use layout::{
     check_limits, dispatch_size, from_gpu_state, max_envs_for_limits, to_gpu_state, GpuEnvState, GpuParams, IoLayout,
@@ -30,13 +32,14 @@ pub use layout::{
 use super::dynamics::{Params, V2};
 use super::rng;
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, ACT_DIM, FLAG_TERMINATED, FLAG_TRUNCATED, OBS_DIM};
-use crate::config::{Config, ControlConfig, Observation};
+use crate::config::{Config, ControlConfig};
 use crate::gpu::GpuContext;
-use layout::{INPUT_BYTES, SECTION_ALIGN, START_BYTES, STATE_BYTES, TENSION_BYTES};
+use layout::SECTION_ALIGN;
+use resources::{create_resources, Resources};
+use transfer::{fill, unpack_all, with_states};
 use program::Specialisation;
 use anyhow::{anyhow, bail, Context as _, Result};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 
 const DONE: u32 = FLAG_TERMINATED | FLAG_TRUNCATED;
@@ -103,60 +106,6 @@ impl Kernel {
     }
 }
 
-fn entry(binding: u32, resource: wgpu::BindingResource<'_>) -> wgpu::BindGroupEntry<'_> {
-    wgpu::BindGroupEntry { binding, resource }
-}
-
-/// Output slices of a range of environments.
-struct OutRows<'a> {
-    obs: &'a mut [f32],
-    reward: &'a mut [f32],
-    error: &'a mut [f32],
-    flags: &'a mut [u32],
-    final_obs: &'a mut [f32],
-}
-
-/// Observations, rewards, errors and flags of the rows read back; the final observation of
-/// every environment whose episode ended. True if some episode ended.
-fn unpack_rows(st: &[GpuEnvState], out: OutRows<'_>, obs_mode: Observation, gp: &GpuParams) -> bool {
-    let mut any_done = false;
-    for (i, (s, row)) in st.iter().zip(out.obs.chunks_exact_mut(OBS_DIM)).enumerate() {
-        row.copy_from_slice(&layout::observe(s, obs_mode, gp));
-        out.reward[i] = s.reward;
-        out.error[i] = s.error;
-        let flags = s.flags();
-        out.flags[i] = flags;
-        if flags & DONE != 0 {
-            out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(row);
-            any_done = true;
-        }
-    }
-    any_done
-}
-
-fn unpack_all(st: &[GpuEnvState], out: &mut StepOutput, obs_mode: Observation, gp: &GpuParams) -> bool {
-    let rows = OutRows {
-        obs: &mut out.obs,
-        reward: &mut out.reward,
-        error: &mut out.error,
-        flags: &mut out.flags,
-        final_obs: &mut out.final_obs,
-    };
-    unpack_rows(st, rows, obs_mode, gp)
-}
-
-/// Copy `src` bytes into the f32/u32 slice `dst` (same length in bytes).
-fn fill<T: bytemuck::Pod>(dst: &mut [T], src: &[u8]) {
-    bytemuck::cast_slice_mut::<T, u8>(dst).copy_from_slice(src);
-}
-
-/// The device states in `bytes` (a mapped range), without a copy when aligned.
-fn with_states<R>(bytes: &[u8], f: impl FnOnce(&[GpuEnvState]) -> R) -> R {
-    match bytemuck::try_cast_slice::<u8, GpuEnvState>(bytes) {
-        Ok(states) => f(states),
-        Err(_) => f(&bytemuck::pod_collect_to_vec::<u8, GpuEnvState>(bytes)),
-    }
-}
 
 pub struct GpuEnv {
     ctx: Arc<GpuContext>,
@@ -228,113 +177,8 @@ impl GpuEnv {
         let dev = &ctx.device;
         let mapped = ctx.mappable_primary;
 
-        let created = ctx.validated("creating the gpu env buffers and pipeline layout", || {
-            let params_buf = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("cspr params (uniform)"),
-                size: std::mem::size_of::<GpuParams>() as u64,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            // Inputs are written through a persistent mapping every step (queue.write_buffer
-            // would allocate a staging buffer per call).
-            let input_usage = if mapped {
-                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::MAP_WRITE
-            } else {
-                wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST
-            };
-            let input_buf = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("cspr step inputs"),
-                size: INPUT_BYTES * n,
-                usage: input_usage,
-                mapped_at_creation: false,
-            });
-            let upload = (!mapped).then(|| {
-                dev.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("cspr input upload staging"),
-                    size: INPUT_BYTES * n,
-                    usage: wgpu::BufferUsages::MAP_WRITE | wgpu::BufferUsages::COPY_SRC,
-                    mapped_at_creation: false,
-                })
-            });
-            let mut io_usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
-            if mapped {
-                io_usage |= wgpu::BufferUsages::MAP_READ;
-            }
-            let io_buf = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("cspr states and step outputs"),
-                size: layout.total,
-                usage: io_usage,
-                mapped_at_creation: false,
-            });
-            let readback = (!mapped).then(|| {
-                dev.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("cspr readback staging"),
-                    size: layout.tension_end(),
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                })
-            });
-            let starts_buf = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("cspr episode starts"),
-                size: START_BYTES * n,
-                usage: wgpu::BufferUsages::STORAGE,
-                mapped_at_creation: false,
-            });
-            let storage = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage { read_only },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("cspr env bind group layout"),
-                entries: &[
-                    wgpu::BindGroupLayoutEntry {
-                        binding: program::BINDING_PARAMS,
-                        visibility: wgpu::ShaderStages::COMPUTE,
-                        ty: wgpu::BindingType::Buffer {
-                            ty: wgpu::BufferBindingType::Uniform,
-                            has_dynamic_offset: false,
-                            min_binding_size: wgpu::BufferSize::new(std::mem::size_of::<GpuParams>() as u64),
-                        },
-                        count: None,
-                    },
-                    storage(program::BINDING_STATES, false),
-                    storage(program::BINDING_INPUTS, true),
-                    storage(program::BINDING_TENSION, false),
-                    storage(program::BINDING_STARTS, false),
-                ],
-            });
-            let section = |offset: u64, size: u64| {
-                wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: &io_buf,
-                    offset,
-                    size: wgpu::BufferSize::new(size),
-                })
-            };
-            let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("cspr env bind group"),
-                layout: &bgl,
-                entries: &[
-                    entry(program::BINDING_PARAMS, params_buf.as_entire_binding()),
-                    entry(program::BINDING_STATES, section(layout.states, STATE_BYTES * n)),
-                    entry(program::BINDING_INPUTS, input_buf.as_entire_binding()),
-                    entry(program::BINDING_TENSION, section(layout.tension, TENSION_BYTES * n)),
-                    entry(program::BINDING_STARTS, starts_buf.as_entire_binding()),
-                ],
-            });
-            let pipeline_layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some("cspr env pipeline layout"),
-                bind_group_layouts: &[Some(&bgl)],
-                immediate_size: 0,
-            });
-            (params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout)
-        })?;
-        let (params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout) = created;
+        let Resources { params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout } =
+            ctx.validated("creating the gpu env buffers and pipeline layout", || create_resources(dev, layout, n, mapped))?;
         let source = program::shader_source(opts.extra_wgsl);
         let module = ctx.validated("compiling shaders/{rng,physics,control,step}.wgsl", || {
             dev.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -457,75 +301,6 @@ impl GpuEnv {
         self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
-    /// Map `range` of `buf` and wait for it, after submission `after` if given (the buffer is
-    /// idle otherwise). Waits for this env's own work only, not for other threads' sharing the
-    /// device.
-    fn map_wait(
-        &self,
-        buf: &wgpu::Buffer,
-        range: std::ops::Range<u64>,
-        mode: wgpu::MapMode,
-        after: Option<wgpu::SubmissionIndex>,
-    ) -> Result<()> {
-        let state = Arc::new(AtomicU8::new(0));
-        let s2 = state.clone();
-        buf.slice(range).map_async(mode, move |r| {
-            s2.store(if r.is_ok() { 1 } else { 2 }, Ordering::Release);
-        });
-        if let Some(idx) = after {
-            self.ctx.wait_for(idx)?;
-        }
-        // Callbacks run in whichever thread polls: with envs sharing the device across threads,
-        // another thread's poll may have taken this callback and not run it yet, so poll again
-        // until it has.
-        let t0 = std::time::Instant::now();
-        loop {
-            if state.load(Ordering::Acquire) == 0 {
-                self.ctx.poll()?;
-            }
-            match state.load(Ordering::Acquire) {
-                1 => return Ok(()),
-                2 => {
-                    self.ctx.check_errors()?;
-                    bail!("mapping a buffer failed on {}", self.ctx.adapter_name())
-                }
-                _ if t0.elapsed() > std::time::Duration::from_secs(120) => {
-                    bail!("mapping a buffer did not complete in 120 s on {}", self.ctx.adapter_name())
-                }
-                _ => std::thread::yield_now(),
-            }
-        }
-    }
-
-    /// Submit `enc` (after copying io[range] into the staging buffer on the copy path), map the
-    /// bytes of `range` and hand them to `f`.
-    fn submit_and_read<T>(
-        &self,
-        mut enc: wgpu::CommandEncoder,
-        range: std::ops::Range<u64>,
-        f: impl FnOnce(&[u8]) -> T,
-    ) -> Result<T> {
-        let (buf, map_range) = match &self.readback {
-            Some(rb) => {
-                enc.copy_buffer_to_buffer(&self.io_buf, range.start, rb, 0, range.end - range.start);
-                (rb, 0..range.end - range.start)
-            }
-            None => (&self.io_buf, range),
-        };
-        let idx = self.ctx.queue.submit([enc.finish()]);
-        self.map_wait(buf, map_range.clone(), wgpu::MapMode::Read, Some(idx))?;
-        let result = {
-            let view = buf
-                .slice(map_range)
-                .get_mapped_range()
-                .map_err(|e| anyhow!("reading mapped gpu memory on {}: {e:?}", self.ctx.adapter_name()))?;
-            f(&view)
-        };
-        buf.unmap();
-        self.ctx.check_errors()?;
-        Ok(result)
-    }
-
     fn states_range(&self) -> std::ops::Range<u64> {
         self.layout.states..self.layout.states_end()
     }
@@ -594,26 +369,6 @@ impl GpuEnv {
                 }
             })
         })
-    }
-
-    /// Write the step inputs through the mapped input (or upload) buffer; on the copy path the
-    /// copy into the input buffer is recorded into `enc`.
-    fn write_inputs(&self, data: &[f32], enc: &mut wgpu::CommandEncoder) -> Result<()> {
-        let size = INPUT_BYTES * self.n as u64;
-        let buf = self.upload.as_ref().unwrap_or(&self.input_buf);
-        self.map_wait(buf, 0..size, wgpu::MapMode::Write, None)?;
-        {
-            let mut view = buf
-                .slice(0..size)
-                .get_mapped_range_mut()
-                .map_err(|e| anyhow!("writing mapped gpu memory on {}: {e:?}", self.ctx.adapter_name()))?;
-            view.copy_from_slice(bytemuck::cast_slice(data));
-        }
-        buf.unmap();
-        if let Some(up) = &self.upload {
-            enc.copy_buffer_to_buffer(up, 0, &self.input_buf, 0, size);
-        }
-        Ok(())
     }
 
     fn check_inputs(&self, data: &[f32]) -> Result<()> {

@@ -247,6 +247,10 @@ pub struct TrainConfig {
     /// Episode length of the training environments (0: `task.episode_steps`). Shorter training
     /// episodes see more start/target pairs; evaluation always runs `task.episode_steps`.
     pub episode_steps: u32,
+    /// Threads each gradient update is split over (its rows, CPU learner): 0 for every core this
+    /// process may run on; more than that is clamped to it (with a note). For a given count a
+    /// run is deterministic; the count changes the order of the gradient sums.
+    pub threads: usize,
 }
 
 impl Default for TrainConfig {
@@ -270,6 +274,7 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Constant,
             lr_final_fraction: 0.1,
             episode_steps: 0,
+            threads: 0,
         }
     }
 }

@@ -26,3 +26,8 @@ pub fn name(device: &Device) -> &'static str {
         Device::Metal(_) => "metal",
     }
 }
+
+/// The cores this process may run on (its CPU affinity, so `taskset` counts), at least 1.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}

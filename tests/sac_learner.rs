@@ -481,3 +481,41 @@ fn act_gives_bounded_seeded_actions() {
     assert_eq!(none.dims(), &[0, A]);
     assert_eq!(l.updates(), 0);
 }
+
+#[test]
+fn updates_split_over_threads_are_deterministic_and_agree_with_one_thread() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let batches: Vec<Batch> = (0..6).map(|_| random_batch(&mut rng, 61)).collect();
+    let learner = |threads: usize| {
+        let mut l = Learner::new(O, A, &small_cfg(), &Device::Cpu, 4).unwrap();
+        l.set_threads(threads).unwrap();
+        assert_eq!(l.threads(), threads);
+        l
+    };
+    let (mut one, mut two, mut two_again, mut three) = (learner(1), learner(2), learner(2), learner(3));
+    for b in &batches {
+        let s1 = one.update(b).unwrap();
+        let s2 = two.update(b).unwrap();
+        let s2b = two_again.update(b).unwrap();
+        three.update(b).unwrap();
+        // The same thread count gives the same bits; another only changes the order of the sums.
+        assert_eq!(s2, s2b);
+        assert!((s1.critic_loss - s2.critic_loss).abs() < 1e-5 * (1.0 + s1.critic_loss.abs()), "{s1:?} {s2:?}");
+        assert!((s1.actor_loss - s2.actor_loss).abs() < 1e-5 * (1.0 + s1.actor_loss.abs()), "{s1:?} {s2:?}");
+    }
+    assert_same_state(&two, &two_again);
+    for other in [&two, &three] {
+        let mut worst = 0f32;
+        for ((n, a), (_, b)) in one.state_tensors().iter().zip(other.state_tensors()) {
+            let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let scale = a.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-4 * scale, "{n}: {x} vs {y}");
+                worst = worst.max((x - y).abs() / scale);
+            }
+        }
+        // The parts really are summed in another order (not the one-thread path in disguise).
+        assert!(worst > 0.0, "{} threads gave exactly the one-thread bits", other.threads());
+    }
+}

@@ -63,6 +63,8 @@ const RESUME_SETS: &[&str] = &[
     "sac.critic_hidden=[32,32]",
     "task.episode_steps=200",
     "eval.episodes=8",
+    // Updates split over two threads (clamped to one on a one-core machine): still exact.
+    "train.threads=2",
 ];
 
 fn train_cmd(out: &Path, sets: &[&str]) -> Command {
@@ -106,6 +108,8 @@ fn sigkill_then_resume_matches_an_uninterrupted_run() {
     let (hb, db) = safetensors_parts(&b.join("policy.safetensors"));
     assert!(da == db, "resumed policy weights differ from the uninterrupted run's");
     assert_eq!(ha, hb, "policy headers differ");
+    // Byte for byte (metadata order included), so users can hash exported policies.
+    assert!(std::fs::read(a.join("policy.safetensors")).unwrap() == std::fs::read(b.join("policy.safetensors")).unwrap());
     for f in ["learner.safetensors", "replay.safetensors", "env.safetensors"] {
         let (ha, da) = safetensors_parts(&a.join("ckpt-000000006000").join(f));
         let (hb, db) = safetensors_parts(&b.join("ckpt-000000006000").join(f));

@@ -1,12 +1,14 @@
 //! `cspr bench sac`: SAC update throughput with the paper's networks (actor and critics
-//! [256, 256], ReLU), an 8-dim observation and a 2-dim action, each update on a fresh batch
-//! sampled from a filled replay buffer (the sampling is inside the timing).
+//! [256, 256], ReLU; `--hidden` for others), an 8-dim observation and a 2-dim action, each
+//! update on a fresh batch sampled from a filled replay buffer (the sampling is inside the
+//! timing), on 1 or more threads (`--threads`).
 //!
 //! Per batch size: `updates_per_s`, `samples_per_s = updates_per_s * batch`, and `gflops`, the
 //! achieved rate of the update's matrix arithmetic (the flops of the matmuls one update runs,
 //! counted from the layer shapes, times the update rate), beside `matmul_gflops`, the rate of a
-//! plain candle matmul `[batch, 256] x [256, 256]` measured in the same run, interleaved with
-//! the updates: the ceiling.
+//! matmul `[batch, h] x [h, h]` (h the first hidden width) with the learner's own kernel and the
+//! rows split over the same threads, measured in the same run, interleaved with the updates: the
+//! ceiling.
 //! On Linux it adds `cpu_share` (on-CPU time over wall time: below `threads` when other
 //! processes compete for the cores) and the rates per on-CPU second.
 use std::io::Write;
@@ -20,6 +22,8 @@ use serde::Serialize;
 
 use super::process_cpu_ns;
 use crate::replay::ReplayBuffer;
+use crate::sac::kernels::{matmul, Kernels};
+use crate::sac::losses::RowSplit;
 use crate::sac::{Learner, SacConfig};
 
 /// Observation and action sizes of the benchmark (the task's).
@@ -31,13 +35,14 @@ pub const BENCH_ACT_DIM: usize = 2;
 pub struct SacBenchResult {
     pub device: String,
     pub threads: usize,
+    pub hidden: Vec<usize>,
     pub batch: usize,
     pub updates: usize,
     pub updates_per_s: f64,
     pub samples_per_s: f64,
     /// Achieved matmul rate of the update.
     pub gflops: f64,
-    /// Plain candle matmul `[batch, 256] x [256, 256]`, same run: the ceiling.
+    /// Matmul `[batch, h] x [h, h]` on the same threads, same run: the ceiling.
     pub matmul_gflops: f64,
     /// `gflops / matmul_gflops`.
     pub ceiling_fraction: f64,
@@ -96,49 +101,89 @@ fn time_per_call(target: Duration, min_reps: usize, device: &Device, mut f: impl
     Ok((t0.elapsed().as_secs_f64() / reps as f64, reps))
 }
 
-/// The ceiling's operands: `x: [batch, 256]`, `w: [256, 256]`.
+/// The ceiling's operands: `x: [batch, h]`, `w: [h, h]` (h the hidden width), multiplied the
+/// way an update multiplies: on the CPU with the learner's kernel, the rows split over `threads`
+/// threads side by side.
 struct Ceiling {
     x: Tensor,
     w: Tensor,
     flops: f64,
+    kernels: Kernels,
+    pool: Option<rayon::ThreadPool>,
+    parts: usize,
 }
 
 impl Ceiling {
-    fn new(batch: usize, device: &Device) -> Result<Self> {
-        let x = Tensor::randn(0f32, 1.0, (batch, 256), device)?;
-        let w = Tensor::randn(0f32, 1.0, (256, 256), device)?;
+    fn new(batch: usize, hidden: usize, threads: usize, device: &Device) -> Result<Self> {
+        let x = Tensor::randn(0f32, 1.0, (batch, hidden), device)?;
+        let w = Tensor::randn(0f32, 1.0, (hidden, hidden), device)?;
+        let kernels = Kernels::for_device(device, false);
+        let pool = if threads > 1 && kernels == Kernels::CpuFused {
+            Some(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| anyhow::anyhow!("thread pool: {e}"))?)
+        } else {
+            None
+        };
+        let c = Self { x, w, flops: 2.0 * (batch * hidden * hidden) as f64, kernels, pool, parts: threads };
         for _ in 0..3 {
-            x.matmul(&w)?;
+            c.once()?;
         }
         device.synchronize()?;
-        Ok(Self { x, w, flops: 2.0 * (batch * 256 * 256) as f64 })
+        Ok(c)
+    }
+
+    fn once(&self) -> Result<()> {
+        match &self.pool {
+            None => {
+                matmul(&self.x, &self.w, self.kernels)?;
+            }
+            Some(pool) => {
+                use rayon::prelude::*;
+                let split = RowSplit { pool: None, parts: self.parts, block_rows: usize::MAX };
+                let ranges = split.part_ranges(self.x.dim(0)?);
+                pool.install(|| {
+                    ranges.into_par_iter().try_for_each(|r| -> Result<()> {
+                        matmul(&self.x.narrow(0, r.start, r.len())?, &self.w, self.kernels)?;
+                        Ok(())
+                    })
+                })?;
+            }
+        }
+        Ok(())
     }
 
     /// Runs the matmul for about `target`; returns (flops, wall s, on-CPU s).
     fn run(&self, target: Duration, device: &Device) -> Result<(f64, f64, Option<f64>)> {
-        let ((_, reps), wall, cpu) = timed(device, || {
-            time_per_call(target, 3, device, || {
-                self.x.matmul(&self.w)?;
-                Ok(())
-            })
-        })?;
+        let ((_, reps), wall, cpu) = timed(device, || time_per_call(target, 3, device, || self.once()))?;
         Ok((self.flops * reps as f64, wall, cpu))
     }
 }
 
-/// The ceiling alone: GFLOP/s of `[batch, 256] x [256, 256]` with candle (wall, on-CPU).
+/// The ceiling alone: GFLOP/s of `[batch, 256] x [256, 256]` on one thread (wall, on-CPU).
 pub fn matmul_gflops(batch: usize, device: &Device) -> Result<(f64, Option<f64>)> {
-    let (f, wall, cpu) = Ceiling::new(batch, device)?.run(Duration::from_millis(300), device)?;
+    let (f, wall, cpu) = Ceiling::new(batch, 256, 1, device)?.run(Duration::from_millis(300), device)?;
     Ok((f / wall / 1e9, cpu.map(|c| f / c / 1e9)))
 }
 
-/// Runs the benchmark for each batch size and writes one line per size (JSON objects with
-/// `json`, else a table).
-pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool, out: &mut dyn Write) -> Result<()> {
+/// What `cspr bench sac` measures: every combination of thread count and batch size.
+#[derive(Debug, Clone)]
+pub struct SacBenchSpec {
+    pub batches: Vec<usize>,
+    pub threads: Vec<usize>,
+    /// Hidden layers of actor and critics (the paper: [256, 256]).
+    pub hidden: Vec<usize>,
+    pub updates: usize,
+}
+
+/// Runs the benchmark for each thread count and batch size and writes one line per pair (JSON
+/// objects with `json`, else a table).
+pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn Write) -> Result<()> {
+    let (batches, updates) = (&spec.batches, spec.updates);
     ensure!(!batches.is_empty(), "no batch sizes given");
+    ensure!(!spec.threads.is_empty() && spec.threads.iter().all(|&t| t >= 1), "--threads must be at least 1");
     ensure!(updates > 0, "--updates must be positive");
-    let cfg = SacConfig::default();
-    let threads = candle_core::utils::get_num_threads();
+    ensure!(!spec.hidden.is_empty() && spec.hidden.iter().all(|&h| h > 0), "--hidden needs positive widths");
+    let cfg = SacConfig { actor_hidden: spec.hidden.clone(), critic_hidden: spec.hidden.clone(), ..SacConfig::default() };
+    let width = spec.hidden[0];
     if !json {
         writeln!(
             out,
@@ -157,9 +202,10 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
             "matmul GF/cpu-s"
         )?;
     }
-    for &b in batches {
+    for (&threads, &b) in spec.threads.iter().flat_map(|t| batches.iter().map(move |b| (t, b))) {
         ensure!(b > 0, "batch sizes must be positive");
         let (mut learner, mut rb) = bench_setup(b, device, &cfg)?;
+        learner.set_threads(threads)?;
         let warmup = updates.clamp(1, 3);
         for _ in 0..warmup {
             learner.update(&rb.sample(b)?)?;
@@ -167,7 +213,7 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
         device.synchronize()?;
         // The updates in up to 5 rounds, each followed by the ceiling matmul for a fifth of the
         // round's time: both rates are averaged over the same stretch of machine conditions.
-        let ceil = Ceiling::new(b, device)?;
+        let ceil = Ceiling::new(b, width, threads, device)?;
         let rounds = updates.min(5);
         let (mut dt, mut cpu, mut c_flops, mut c_wall, mut c_cpu) = (0.0, Some(0.0), 0.0, 0.0, Some(0.0));
         let add = |acc: Option<f64>, x: Option<f64>| acc.zip(x).map(|(a, x)| a + x);
@@ -194,6 +240,7 @@ pub fn bench_sac(batches: &[usize], updates: usize, device: &Device, json: bool,
         let r = SacBenchResult {
             device: crate::device::name(device).to_string(),
             threads,
+            hidden: spec.hidden.clone(),
             batch: b,
             updates,
             updates_per_s: ups,

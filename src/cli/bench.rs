@@ -1,6 +1,6 @@
 //! `cspr bench env|sac`.
 use super::{BackendArg, ConfigArgs, IntegratorArg};
-use crate::config::{Backend, Integrator, LearnerDevice};
+use crate::config::{Backend, ConfigError, Integrator, LearnerDevice};
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use std::io::Write;
@@ -28,6 +28,12 @@ pub(super) enum BenchCmd {
         batch: Vec<usize>,
         #[arg(long, default_value_t = 50)]
         updates: usize,
+        /// Threads an update is split over (one row each).
+        #[arg(long, value_delimiter = ',', default_value = "1")]
+        threads: Vec<usize>,
+        /// Hidden layers of actor and critics.
+        #[arg(long, value_delimiter = ',', default_value = "256,256")]
+        hidden: Vec<usize>,
         #[arg(long, value_enum, default_value = "cpu")]
         device: DeviceArg,
         #[arg(long)]
@@ -51,12 +57,16 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             let i: Vec<Integrator> = integrator.into_iter().map(Into::into).collect();
             crate::bench::env::bench_env(&c, &envs, steps, &b, &i, json, &mut lock)
         }
-        BenchCmd::Sac { batch, updates, device, json } => {
+        BenchCmd::Sac { batch, updates, threads, hidden, device, json } => {
+            if let Some(t) = threads.iter().find(|&&t| t == 0 || t > crate::device::cores()) {
+                return Err(ConfigError::new("--threads", format!("{t}: must be in 1..={} (the cores here)", crate::device::cores())).into());
+            }
             let dev = crate::device::open(match device {
                 DeviceArg::Cpu => LearnerDevice::Cpu,
                 DeviceArg::Cuda => LearnerDevice::Cuda,
             })?;
-            crate::bench::sac::bench_sac(&batch, updates, &dev, json, &mut lock)
+            let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, updates };
+            crate::bench::sac::bench_sac(&spec, &dev, json, &mut lock)
         }
     }?;
     lock.flush()?;

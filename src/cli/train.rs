@@ -27,6 +27,10 @@ pub(super) struct Args {
     /// DIR/seed-N.log; a failed run does not stop the others. Default: 1.
     #[arg(long)]
     jobs: Option<usize>,
+    /// Threads each update is split over (sets train.threads; default: every core, or the cores
+    /// divided among the --jobs).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Leave the replay buffer out of checkpoints (smaller; resume is then not exact).
     #[arg(long)]
     no_checkpoint_replay: bool,
@@ -37,13 +41,34 @@ pub(super) fn run(a: Args) -> Result<()> {
     if jobs == 0 {
         return Err(ConfigError::new("--jobs", "must be at least 1").into());
     }
+    let cores = crate::device::cores();
+    if let Some(t) = a.threads {
+        if t == 0 || t > cores {
+            return Err(ConfigError::new("--threads", format!("{t}: must be in 1..={cores} (the cores this process may use); omit it to use them all")).into());
+        }
+    }
+    // Side by side, the runs share the cores.
+    let threads = a.threads.or((jobs > 1).then(|| (cores / jobs).max(1)));
     if !a.resume.is_empty() {
         if jobs > 1 && a.resume.len() > 1 {
-            let tasks = a.resume.iter().map(|d| (vec!["train".into(), "--resume".into(), d.display().to_string()], log_path(d))).collect();
+            let tasks = a
+                .resume
+                .iter()
+                .map(|d| {
+                    let mut args: Vec<String> = vec!["train".into(), "--resume".into(), d.display().to_string()];
+                    if let Some(t) = threads {
+                        args.extend(["--threads".into(), t.to_string()]);
+                    }
+                    (args, log_path(d))
+                })
+                .collect();
             return run_side_by_side(tasks, jobs);
         }
         for dir in &a.resume {
             let mut t = Trainer::resume(dir)?;
+            if let Some(n) = threads {
+                t.set_threads(n)?;
+            }
             eprintln!("resuming {} at {} env steps", dir.display(), t.env_steps());
             print_summary(&t.run(&mut Bar::default())?);
         }
@@ -52,6 +77,9 @@ pub(super) fn run(a: Args) -> Result<()> {
     let (mut cfg, name) = a.cfg.load()?;
     if a.no_checkpoint_replay {
         cfg.train.checkpoint_replay = false;
+    }
+    if let Some(t) = a.threads {
+        cfg.train.threads = t;
     }
     if a.seeds.is_empty() {
         let s = a.seed.unwrap_or(cfg.train.seed);
@@ -87,6 +115,9 @@ pub(super) fn run(a: Args) -> Result<()> {
             }
             if a.no_checkpoint_replay {
                 args.push("--no-checkpoint-replay".into());
+            }
+            if let Some(t) = threads {
+                args.extend(["--threads".into(), t.to_string()]);
             }
             args.extend(["--seed".into(), s.to_string(), "--out".into(), dir.display().to_string()]);
             (args, log_path(&dir))

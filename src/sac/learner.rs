@@ -68,6 +68,9 @@ pub struct Learner {
     /// Noise of [`Learner::act`].
     rng_act: ChaCha8Rng,
     updates: u64,
+    /// Threads an update's rows are split over (CPU), and their pool (None for one thread).
+    threads: usize,
+    pool: Option<std::sync::Arc<rayon::ThreadPool>>,
 }
 
 const FORMAT_KEY: &str = "cspr.format";
@@ -176,6 +179,8 @@ impl Learner {
             rng_update: source.rng("rng.update", RNG_STREAM_UPDATE)?,
             rng_act: source.rng("rng.act", RNG_STREAM_ACT)?,
             updates: source.counter("updates")?,
+            threads: 1,
+            pool: None,
         })
     }
 
@@ -213,6 +218,33 @@ impl Learner {
 
     pub fn optimizers(&self) -> (&Adam, &Adam, &Adam) {
         (&self.opt_actor, &self.opt_critic, &self.opt_alpha)
+    }
+
+    /// Split every update's rows over `threads` threads (CPU kernels only; other devices ignore
+    /// it). The result depends on the number of threads (the order of the gradient sums) and on
+    /// nothing else: for a given count, runs are deterministic.
+    pub fn set_threads(&mut self, threads: usize) -> anyhow::Result<()> {
+        ensure!(threads >= 1, "the learner needs at least one thread");
+        if threads == self.threads {
+            return Ok(());
+        }
+        self.pool = if threads > 1 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("cspr-learner-{i}"))
+                .build()
+                .map_err(|e| anyhow::anyhow!("cannot start {threads} learner threads: {e}"))?;
+            Some(std::sync::Arc::new(pool))
+        } else {
+            None
+        };
+        self.threads = threads;
+        Ok(())
+    }
+
+    /// Threads an update is split over.
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     /// Gradient updates done so far.
@@ -281,15 +313,20 @@ impl Learner {
         let eps_pi = self.noise(&mut rng, b)?;
         let eps_next = self.noise(&mut rng, b)?;
 
-        // On the CPU the losses run over blocks of rows that stay in cache.
-        let chunk = match self.kernels {
-            Kernels::CpuFused if cfg.cpu_chunk_rows > 0 => cfg.cpu_chunk_rows,
-            _ => usize::MAX,
+        // On the CPU the rows are split over the learner's threads, each part in blocks of rows
+        // that stay in cache.
+        let split = match self.kernels {
+            Kernels::CpuFused => losses::RowSplit {
+                pool: self.pool.as_deref(),
+                parts: self.threads,
+                block_rows: if cfg.cpu_chunk_rows > 0 { cfg.cpu_chunk_rows } else { usize::MAX },
+            },
+            Kernels::Generic => losses::RowSplit::blocks(usize::MAX),
         };
 
         // Critics.
-        let y = losses::critic_target_chunked(&self.actor, &self.critic_target, batch, &eps_next, alpha, cfg.gamma, chunk)?;
-        let c = losses::critic_loss_chunked(&self.critic, batch, &y, chunk)?;
+        let y = losses::critic_target_split(&self.actor, &self.critic_target, batch, &eps_next, alpha, cfg.gamma, &split)?;
+        let c = losses::critic_loss_split(&self.critic, batch, &y, &split)?;
         ensure!(c.loss.is_finite(), "critic loss is {} (update {})", c.loss, self.updates);
         let c_grads = c.grads.flat();
         ensure_finite(&c_grads, "the critic gradients", self.kernels)?;
@@ -298,7 +335,7 @@ impl Learner {
         critic.mlp.set_params(critic_step.params.clone())?;
 
         // Actor, against the updated critics.
-        let a = losses::actor_loss_chunked(&self.actor, &critic, &batch.obs, &eps_pi, alpha, chunk)?;
+        let a = losses::actor_loss_split(&self.actor, &critic, &batch.obs, &eps_pi, alpha, &split)?;
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;

@@ -44,16 +44,34 @@ pub fn critic_target_chunked(
     gamma: f64,
     chunk_rows: usize,
 ) -> anyhow::Result<Tensor> {
-    let mut parts = Vec::new();
-    for (rows, batch) in batch.row_chunks(chunk_rows)? {
-        let next = actor.distribution(&batch.next_obs)?.rsample(&eps_next.narrow(0, rows.start, rows.len())?)?;
-        let q_next = target_critic.forward(&batch.next_obs, &next.action)?; // [2, b, 1]
-        let q_min = q_next.min(0)?.squeeze(1)?; // [b]
-        let soft_v = (q_min - next.log_prob.affine(alpha, 0.0)?)?;
-        let not_done = batch.terminated.affine(-gamma, gamma)?; // gamma (1 - d)
-        parts.push((&batch.reward + (soft_v * not_done)?)?);
-    }
-    Ok(if parts.len() == 1 { parts.remove(0) } else { Tensor::cat(&parts, 0)? })
+    critic_target_split(actor, target_critic, batch, eps_next, alpha, gamma, &RowSplit::blocks(chunk_rows))
+}
+
+/// [`critic_target`] with the rows spread as `split` says (the same values).
+pub fn critic_target_split(
+    actor: &Actor,
+    target_critic: &Critic,
+    batch: &Batch,
+    eps_next: &Tensor,
+    alpha: f64,
+    gamma: f64,
+    split: &RowSplit,
+) -> anyhow::Result<Tensor> {
+    let parts = split.map(batch.len(), |part| {
+        let mut out = Vec::new();
+        for rows in split.blocks_of(part) {
+            let b = batch.rows(rows.start, rows.len())?;
+            let next = actor.distribution(&b.next_obs)?.rsample(&eps_next.narrow(0, rows.start, rows.len())?)?;
+            let q_next = target_critic.forward(&b.next_obs, &next.action)?; // [2, b, 1]
+            let q_min = q_next.min(0)?.squeeze(1)?; // [b]
+            let soft_v = (q_min - next.log_prob.affine(alpha, 0.0)?)?;
+            let not_done = b.terminated.affine(-gamma, gamma)?; // gamma (1 - d)
+            out.push((&b.reward + (soft_v * not_done)?)?);
+        }
+        Ok(out)
+    })?;
+    let mut all: Vec<Tensor> = parts.into_iter().flatten().collect();
+    Ok(if all.len() == 1 { all.remove(0) } else { Tensor::cat(&all, 0)? })
 }
 
 /// Value and gradient of the critic loss.
@@ -76,15 +94,33 @@ pub fn critic_loss(critic: &Critic, batch: &Batch, target: &Tensor) -> anyhow::R
 /// [`critic_loss`] accumulated over blocks of `chunk_rows` rows (the same value and gradient up
 /// to the order of the sums).
 pub fn critic_loss_chunked(critic: &Critic, batch: &Batch, target: &Tensor, chunk_rows: usize) -> anyhow::Result<CriticLoss> {
+    critic_loss_split(critic, batch, target, &RowSplit::blocks(chunk_rows))
+}
+
+/// [`critic_loss`] with the rows spread as `split` says; the parts' sums are added in part order.
+pub fn critic_loss_split(critic: &Critic, batch: &Batch, target: &Tensor, split: &RowSplit) -> anyhow::Result<CriticLoss> {
     let b = batch.len() as f64;
+    let parts = split.map(batch.len(), |part| {
+        let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
+        for rows in split.blocks_of(part) {
+            let batch = batch.rows(rows.start, rows.len())?;
+            let (q, tape) = critic.forward_taped(&batch.obs, &batch.action)?; // [2, b, 1]
+            let diff = q.broadcast_sub(&target.narrow(0, rows.start, rows.len())?.reshape((1, (), 1))?)?;
+            loss += scalar(&diff.sqr()?.sum_all()?)? * 0.5 / b;
+            q_sum += scalar(&q.sum_all()?)?;
+            // dJ/dQ_i = (Q_i - y) / B
+            let g = critic.weight_grads(&tape, &diff.affine(1.0 / b, 0.0)?)?;
+            grads = Some(match grads {
+                None => g,
+                Some(acc) => acc.add(&g, critic.mlp.kernels)?,
+            });
+        }
+        Ok((loss, q_sum, grads.context("empty part")?))
+    })?;
     let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
-    for (rows, batch) in batch.row_chunks(chunk_rows)? {
-        let (q, tape) = critic.forward_taped(&batch.obs, &batch.action)?; // [2, b, 1]
-        let diff = q.broadcast_sub(&target.narrow(0, rows.start, rows.len())?.reshape((1, (), 1))?)?;
-        loss += scalar(&diff.sqr()?.sum_all()?)? * 0.5 / b;
-        q_sum += scalar(&q.sum_all()?)?;
-        // dJ/dQ_i = (Q_i - y) / B
-        let g = critic.weight_grads(&tape, &diff.affine(1.0 / b, 0.0)?)?;
+    for (l, q, g) in parts {
+        loss += l;
+        q_sum += q;
         grads = Some(match grads {
             None => g,
             Some(acc) => acc.add(&g, critic.mlp.kernels)?,
@@ -121,43 +157,99 @@ pub fn actor_loss_chunked(
     alpha: f64,
     chunk_rows: usize,
 ) -> anyhow::Result<ActorLoss> {
+    actor_loss_split(actor, critic, obs, eps, alpha, &RowSplit::blocks(chunk_rows))
+}
+
+/// [`actor_loss`] with the rows spread as `split` says; the parts' sums are added in part order.
+pub fn actor_loss_split(actor: &Actor, critic: &Critic, obs: &Tensor, eps: &Tensor, alpha: f64, split: &RowSplit) -> anyhow::Result<ActorLoss> {
     let b = obs.dim(0)?;
     let bf = b as f64;
+    let parts = split.map(b, |part| {
+        let (mut loss, mut log_prob_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
+        for rows in split.blocks_of(part) {
+            let (obs, eps) = (obs.narrow(0, rows.start, rows.len())?, eps.narrow(0, rows.start, rows.len())?);
+            let (head, actor_tape) = actor.mlp.forward_taped(&obs)?;
+            let dist = super::distribution::SquashedGaussian::with_kernels(
+                &head.squeeze(0)?,
+                actor.act_dim,
+                actor.log_std_min,
+                actor.log_std_max,
+                actor.mlp.kernels,
+            )?;
+            let s: SquashedSample = dist.rsample(&eps)?;
+            let (q, critic_tape) = critic.forward_taped(&obs, &s.action)?; // [2, b, 1]
+            let (q1, q2) = (q.get(0)?, q.get(1)?); // [b, 1]
+            let q_min = q1.minimum(&q2)?;
+            loss += scalar(&(s.log_prob.affine(alpha, 0.0)? - q_min.squeeze(1)?)?.sum_all()?)? / bf;
+            log_prob_sum += scalar(&s.log_prob.sum_all()?)?;
+            // dJ/dQ_i = -1/B on the smaller twin (the first on ties), 0 on the other: each row runs
+            // back through the twin it took the minimum from.
+            let which: Vec<u8> = q1.le(&q2)?.flatten_all()?.to_vec1::<u8>()?.iter().map(|&first| 1 - first).collect();
+            let d_q = vec![(-1.0 / bf) as f32; which.len()];
+            let d_action = critic.action_grad_selected(&critic_tape, &d_q, &which)?; // [b, A]
+            let d_head = dist.rsample_backward(&s, &d_action, alpha / bf)?;
+            let (g, _) = actor.mlp.backward(&actor_tape, &d_head.unsqueeze(0)?, true, None)?;
+            let g = g.context("actor gradients")?;
+            grads = Some(match grads {
+                None => g,
+                Some(acc) => acc.add(&g, actor.mlp.kernels)?,
+            });
+        }
+        Ok((loss, log_prob_sum, grads.context("empty part")?))
+    })?;
     let (mut loss, mut log_prob_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
-    for rows in row_ranges(b, chunk_rows) {
-        let (obs, eps) = (obs.narrow(0, rows.start, rows.len())?, eps.narrow(0, rows.start, rows.len())?);
-        let (head, actor_tape) = actor.mlp.forward_taped(&obs)?;
-        let dist = super::distribution::SquashedGaussian::with_kernels(
-            &head.squeeze(0)?,
-            actor.act_dim,
-            actor.log_std_min,
-            actor.log_std_max,
-            actor.mlp.kernels,
-        )?;
-        let s: SquashedSample = dist.rsample(&eps)?;
-        let (q, critic_tape) = critic.forward_taped(&obs, &s.action)?; // [2, b, 1]
-        let (q1, q2) = (q.get(0)?, q.get(1)?); // [b, 1]
-        let q_min = q1.minimum(&q2)?;
-        loss += scalar(&(s.log_prob.affine(alpha, 0.0)? - q_min.squeeze(1)?)?.sum_all()?)? / bf;
-        log_prob_sum += scalar(&s.log_prob.sum_all()?)?;
-        // dJ/dQ_i = -1/B on the smaller twin (the first on ties), 0 on the other: each row runs
-        // back through the twin it took the minimum from.
-        let which: Vec<u8> = q1.le(&q2)?.flatten_all()?.to_vec1::<u8>()?.iter().map(|&first| 1 - first).collect();
-        let d_q = vec![(-1.0 / bf) as f32; which.len()];
-        let d_action = critic.action_grad_selected(&critic_tape, &d_q, &which)?; // [b, A]
-        let d_head = dist.rsample_backward(&s, &d_action, alpha / bf)?;
-        let (g, _) = actor.mlp.backward(&actor_tape, &d_head.unsqueeze(0)?, true, None)?;
-        let g = g.context("actor gradients")?;
+    for (l, lp, g) in parts {
+        loss += l;
+        log_prob_sum += lp;
         grads = Some(match grads {
             None => g,
             Some(acc) => acc.add(&g, actor.mlp.kernels)?,
         });
     }
-    Ok(ActorLoss {
-        loss: loss as f32,
-        log_prob_mean: (log_prob_sum / bf) as f32,
-        grads: grads.context("empty batch")?,
-    })
+    Ok(ActorLoss { loss: loss as f32, log_prob_mean: (log_prob_sum / bf) as f32, grads: grads.context("empty batch")? })
+}
+
+/// How a loss spreads the rows of a batch: `parts` contiguous parts of (nearly) equal size, run
+/// side by side on `pool` when there is one, each walked in blocks of at most `block_rows` rows
+/// (activations stay in cache). Results are combined in part order, so for a given number of
+/// parts the value is deterministic whatever the scheduling; one part of whole-batch blocks is
+/// the plain loss.
+pub struct RowSplit<'a> {
+    pub pool: Option<&'a rayon::ThreadPool>,
+    pub parts: usize,
+    pub block_rows: usize,
+}
+
+impl RowSplit<'_> {
+    /// One part, in blocks of `block_rows` rows (`usize::MAX`: the whole batch at once).
+    pub fn blocks(block_rows: usize) -> Self {
+        RowSplit { pool: None, parts: 1, block_rows }
+    }
+
+    /// `0..n` as `parts` contiguous ranges of nearly equal length (no empty ones).
+    pub fn part_ranges(&self, n: usize) -> Vec<std::ops::Range<usize>> {
+        let p = self.parts.clamp(1, n.max(1));
+        (0..p).map(|i| (i * n / p)..((i + 1) * n / p)).filter(|r| !r.is_empty()).collect()
+    }
+
+    /// A part's rows in blocks of at most `block_rows`.
+    pub fn blocks_of(&self, part: std::ops::Range<usize>) -> Vec<std::ops::Range<usize>> {
+        row_ranges(part.len(), self.block_rows).into_iter().map(|r| (r.start + part.start)..(r.end + part.start)).collect()
+    }
+
+    /// `f` of every part of `0..n`, in part order (side by side on the pool when there is one).
+    pub fn map<T: Send>(
+        &self,
+        n: usize,
+        f: impl Fn(std::ops::Range<usize>) -> anyhow::Result<T> + Sync,
+    ) -> anyhow::Result<Vec<T>> {
+        use rayon::prelude::*;
+        let parts = self.part_ranges(n);
+        match self.pool {
+            Some(pool) if parts.len() > 1 => pool.install(|| parts.into_par_iter().map(&f).collect()),
+            _ => parts.into_iter().map(f).collect(),
+        }
+    }
 }
 
 /// `0..n` in consecutive ranges of at most `chunk` (one range if `chunk >= n`).

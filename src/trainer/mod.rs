@@ -61,6 +61,20 @@ fn train_env_config(cfg: &Config) -> Config {
     c
 }
 
+/// The learner's threads for `train.threads` (0: every core; more than the cores: clamped, with
+/// a note on stderr).
+pub fn learner_threads(configured: usize) -> usize {
+    let cores = crate::device::cores();
+    match configured {
+        0 => cores,
+        t if t > cores => {
+            eprintln!("note: train.threads = {t} but this process may use {cores} cores: using {cores}");
+            cores
+        }
+        t => t,
+    }
+}
+
 /// Where a run's state comes from: nothing (a fresh run) or a checkpoint directory.
 pub enum RunState {
     Fresh,
@@ -148,7 +162,7 @@ impl Trainer {
         } else {
             None
         };
-        let (st, learner, replay, obs, ep_returns) = match &state {
+        let (st, mut learner, replay, obs, ep_returns) = match &state {
             RunState::Fresh => {
                 let obs = env.reset(seed)?;
                 let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
@@ -174,6 +188,7 @@ impl Trainer {
                 (st, learner, replay, ef.obs, ef.episode_returns)
             }
         };
+        learner.set_threads(learner_threads(cfg.train.threads))?;
         Ok(Self {
             rng: st.rng()?,
             cfg,
@@ -212,6 +227,13 @@ impl Trainer {
 
     pub fn env_steps(&self) -> u64 {
         self.st.env_steps
+    }
+
+    /// Split the learner's updates over `threads` threads from now on (a resumed run on another
+    /// machine; the result then differs from an uninterrupted run in the order of the sums).
+    pub fn set_threads(&mut self, threads: usize) -> Result<()> {
+        self.cfg.train.threads = threads;
+        self.learner.set_threads(learner_threads(threads))
     }
 
     /// One iteration: N actions, one batched step, N transitions, G updates.

@@ -333,6 +333,19 @@ impl Default for ControlConfig {
 // SAC hyperparameters. Defaults are the stable-baselines SAC defaults the paper ran (NOTES.md),
 // with Table 1's learning rate and network sizes.
 
+/// The arithmetic of the networks' matrix products on the CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum MatmulPrecision {
+    /// f32 throughout (`gemm`).
+    #[default]
+    F32,
+    /// Products of bf16-rounded inputs accumulated in f32 on the AMX tiles (Sapphire Rapids and
+    /// later), where the shapes pay; f32 elsewhere, and everywhere on CPUs without AMX (detected
+    /// at run time). Weights, gradients and optimizer state stay f32.
+    Bf16,
+}
+
 /// Hidden-layer activation of the MLPs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -385,6 +398,8 @@ pub struct SacConfig {
     /// Compute with stock candle ops only (the path non-CPU devices take), even on the CPU,
     /// instead of the fused CPU kernels. For testing that path; slower.
     pub generic_kernels: bool,
+    /// Matmul arithmetic on the CPU: `f32` or `bf16` (AMX tiles, f32 accumulation).
+    pub matmul: MatmulPrecision,
 }
 
 impl Default for SacConfig {
@@ -409,6 +424,7 @@ impl Default for SacConfig {
             target_update_interval: 1,
             cpu_chunk_rows: 512,
             generic_kernels: false,
+            matmul: MatmulPrecision::F32,
         }
     }
 }

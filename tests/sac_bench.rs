@@ -8,7 +8,7 @@ use cspr::bench::sac::{bench_sac, SacBenchSpec};
 #[test]
 fn bench_sac_writes_one_json_object_per_batch() {
     let mut out = Vec::new();
-    let spec = SacBenchSpec { batches: vec![8, 16], threads: vec![1, 2], hidden: vec![16, 16], updates: 2 };
+    let spec = SacBenchSpec { batches: vec![8, 16], threads: vec![1, 2], hidden: vec![16, 16], precisions: vec![cspr::config::MatmulPrecision::F32], updates: 2 };
     bench_sac(&spec, &Device::Cpu, true, &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     let lines: Vec<&str> = text.lines().collect();
@@ -37,6 +37,6 @@ fn bench_table() {
     let updates: usize = std::env::var("CSPR_BENCH_UPDATES").ok().and_then(|s| s.parse().ok()).unwrap_or(20);
     let json = std::env::var("CSPR_BENCH_JSON").is_ok();
     let mut out = std::io::stdout();
-    let spec = SacBenchSpec { batches, threads: vec![1, 2], hidden: vec![256, 256], updates };
+    let spec = SacBenchSpec { batches, threads: vec![1, 2], hidden: vec![256, 256], precisions: vec![cspr::config::MatmulPrecision::F32, cspr::config::MatmulPrecision::Bf16], updates };
     bench_sac(&spec, &Device::Cpu, json, &mut out).unwrap();
 }

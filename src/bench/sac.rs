@@ -22,6 +22,7 @@ use serde::Serialize;
 
 use super::process_cpu_ns;
 use crate::replay::ReplayBuffer;
+use crate::config::MatmulPrecision;
 use crate::sac::kernels::{matmul, Kernels};
 use crate::sac::losses::RowSplit;
 use crate::sac::{Learner, SacConfig};
@@ -36,6 +37,8 @@ pub struct SacBenchResult {
     pub device: String,
     pub threads: usize,
     pub hidden: Vec<usize>,
+    /// `f32`, or `bf16` where the AMX kernel runs (`bf16_fallback_f32` when the CPU has none).
+    pub matmul: String,
     pub batch: usize,
     pub updates: usize,
     pub updates_per_s: f64,
@@ -109,12 +112,13 @@ struct Ceiling {
     w: Tensor,
     flops: f64,
     kernels: Kernels,
+    precision: MatmulPrecision,
     pool: Option<rayon::ThreadPool>,
     parts: usize,
 }
 
 impl Ceiling {
-    fn new(batch: usize, hidden: usize, threads: usize, device: &Device) -> Result<Self> {
+    fn new(batch: usize, hidden: usize, threads: usize, precision: MatmulPrecision, device: &Device) -> Result<Self> {
         let x = Tensor::randn(0f32, 1.0, (batch, hidden), device)?;
         let w = Tensor::randn(0f32, 1.0, (hidden, hidden), device)?;
         let kernels = Kernels::for_device(device, false);
@@ -123,7 +127,7 @@ impl Ceiling {
         } else {
             None
         };
-        let c = Self { x, w, flops: 2.0 * (batch * hidden * hidden) as f64, kernels, pool, parts: threads };
+        let c = Self { x, w, flops: 2.0 * (batch * hidden * hidden) as f64, kernels, precision, pool, parts: threads };
         for _ in 0..3 {
             c.once()?;
         }
@@ -134,7 +138,7 @@ impl Ceiling {
     fn once(&self) -> Result<()> {
         match &self.pool {
             None => {
-                matmul(&self.x, &self.w, self.kernels)?;
+                matmul(&self.x, &self.w, self.kernels, self.precision)?;
             }
             Some(pool) => {
                 use rayon::prelude::*;
@@ -142,7 +146,7 @@ impl Ceiling {
                 let ranges = split.part_ranges(self.x.dim(0)?);
                 pool.install(|| {
                     ranges.into_par_iter().try_for_each(|r| -> Result<()> {
-                        matmul(&self.x.narrow(0, r.start, r.len())?, &self.w, self.kernels)?;
+                        matmul(&self.x.narrow(0, r.start, r.len())?, &self.w, self.kernels, self.precision)?;
                         Ok(())
                     })
                 })?;
@@ -160,7 +164,7 @@ impl Ceiling {
 
 /// The ceiling alone: GFLOP/s of `[batch, 256] x [256, 256]` on one thread (wall, on-CPU).
 pub fn matmul_gflops(batch: usize, device: &Device) -> Result<(f64, Option<f64>)> {
-    let (f, wall, cpu) = Ceiling::new(batch, 256, 1, device)?.run(Duration::from_millis(300), device)?;
+    let (f, wall, cpu) = Ceiling::new(batch, 256, 1, MatmulPrecision::F32, device)?.run(Duration::from_millis(300), device)?;
     Ok((f / wall / 1e9, cpu.map(|c| f / c / 1e9)))
 }
 
@@ -171,6 +175,8 @@ pub struct SacBenchSpec {
     pub threads: Vec<usize>,
     /// Hidden layers of actor and critics (the paper: [256, 256]).
     pub hidden: Vec<usize>,
+    /// Matmul arithmetic (`sac.matmul`): every combination is measured.
+    pub precisions: Vec<MatmulPrecision>,
     pub updates: usize,
 }
 
@@ -187,8 +193,9 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
     if !json {
         writeln!(
             out,
-            "{:>6} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9} {:>9} {:>14} {:>16}",
+            "{:>6} {:>7} {:>7} {:>7} {:>8} {:>12} {:>13} {:>8} {:>14} {:>9} {:>9} {:>14} {:>16}",
             "device",
+            "matmul",
             "threads",
             "batch",
             "updates",
@@ -202,8 +209,14 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
             "matmul GF/cpu-s"
         )?;
     }
-    for (&threads, &b) in spec.threads.iter().flat_map(|t| batches.iter().map(move |b| (t, b))) {
+    let cases: Vec<(MatmulPrecision, usize, usize)> = spec
+        .precisions
+        .iter()
+        .flat_map(|&p| spec.threads.iter().flat_map(move |&t| batches.iter().map(move |&b| (p, t, b))))
+        .collect();
+    for (precision, threads, b) in cases {
         ensure!(b > 0, "batch sizes must be positive");
+        let cfg = SacConfig { matmul: precision, ..cfg.clone() };
         let (mut learner, mut rb) = bench_setup(b, device, &cfg)?;
         learner.set_threads(threads)?;
         let warmup = updates.clamp(1, 3);
@@ -213,7 +226,7 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
         device.synchronize()?;
         // The updates in up to 5 rounds, each followed by the ceiling matmul for a fifth of the
         // round's time: both rates are averaged over the same stretch of machine conditions.
-        let ceil = Ceiling::new(b, width, threads, device)?;
+        let ceil = Ceiling::new(b, width, threads, precision, device)?;
         let rounds = updates.min(5);
         let (mut dt, mut cpu, mut c_flops, mut c_wall, mut c_cpu) = (0.0, Some(0.0), 0.0, 0.0, Some(0.0));
         let add = |acc: Option<f64>, x: Option<f64>| acc.zip(x).map(|(a, x)| a + x);
@@ -241,6 +254,11 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
             device: crate::device::name(device).to_string(),
             threads,
             hidden: spec.hidden.clone(),
+            matmul: match precision {
+                MatmulPrecision::F32 => "f32".into(),
+                MatmulPrecision::Bf16 if crate::sac::kernels::bf16_available() => "bf16".into(),
+                MatmulPrecision::Bf16 => "bf16_fallback_f32".into(),
+            },
             batch: b,
             updates,
             updates_per_s: ups,
@@ -258,8 +276,9 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
         } else {
             writeln!(
                 out,
-                "{:>6} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}% {:>9} {:>14} {:>16}",
+                "{:>6} {:>7} {:>7} {:>7} {:>8} {:>12.2} {:>13.0} {:>8.1} {:>14.1} {:>8.0}% {:>9} {:>14} {:>16}",
                 r.device,
+                r.matmul,
                 r.threads,
                 r.batch,
                 r.updates,

@@ -1,6 +1,6 @@
 //! `cspr bench env|sac`.
 use super::{BackendArg, ConfigArgs, IntegratorArg};
-use crate::config::{Backend, ConfigError, Integrator, LearnerDevice};
+use crate::config::{Backend, ConfigError, Integrator, LearnerDevice, MatmulPrecision};
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use std::io::Write;
@@ -34,11 +34,20 @@ pub(super) enum BenchCmd {
         /// Hidden layers of actor and critics.
         #[arg(long, value_delimiter = ',', default_value = "256,256")]
         hidden: Vec<usize>,
+        /// Matmul arithmetic (sac.matmul): f32, bf16 (AMX), or both.
+        #[arg(long, value_delimiter = ',', value_enum, default_value = "f32")]
+        matmul: Vec<MatmulArg>,
         #[arg(long, value_enum, default_value = "cpu")]
         device: DeviceArg,
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+pub(super) enum MatmulArg {
+    F32,
+    Bf16,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -57,7 +66,7 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             let i: Vec<Integrator> = integrator.into_iter().map(Into::into).collect();
             crate::bench::env::bench_env(&c, &envs, steps, &b, &i, json, &mut lock)
         }
-        BenchCmd::Sac { batch, updates, threads, hidden, device, json } => {
+        BenchCmd::Sac { batch, updates, threads, hidden, matmul, device, json } => {
             if let Some(t) = threads.iter().find(|&&t| t == 0 || t > crate::device::cores()) {
                 return Err(ConfigError::new("--threads", format!("{t}: must be in 1..={} (the cores here)", crate::device::cores())).into());
             }
@@ -65,7 +74,14 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
                 DeviceArg::Cpu => LearnerDevice::Cpu,
                 DeviceArg::Cuda => LearnerDevice::Cuda,
             })?;
-            let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, updates };
+            let precisions = matmul
+                .into_iter()
+                .map(|m| match m {
+                    MatmulArg::F32 => MatmulPrecision::F32,
+                    MatmulArg::Bf16 => MatmulPrecision::Bf16,
+                })
+                .collect();
+            let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, precisions, updates };
             crate::bench::sac::bench_sac(&spec, &dev, json, &mut lock)
         }
     }?;

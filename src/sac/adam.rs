@@ -63,6 +63,12 @@ impl Adam {
 
     /// The parameters and state after one step on `grads`; `self` and `params` are unchanged.
     pub fn propose(&self, params: &[Tensor], grads: &[Tensor]) -> anyhow::Result<AdamStep> {
+        self.propose_on(params, grads, None)
+    }
+
+    /// [`Adam::propose`] with the CPU pass spread over `pool` (the same bits: the update is
+    /// element by element).
+    pub fn propose_on(&self, params: &[Tensor], grads: &[Tensor], pool: Option<&rayon::ThreadPool>) -> anyhow::Result<AdamStep> {
         ensure!(
             params.len() == self.m.len() && grads.len() == self.m.len(),
             "adam: {} moments, {} parameters, {} gradients",
@@ -84,7 +90,7 @@ impl Adam {
                 m.dims()
             );
             let (p2, m2, v2) = match self.kernels {
-                Kernels::CpuFused => cpu_adam(p, g, m, v, c, step_size, inv_bc2_sqrt)?,
+                Kernels::CpuFused => cpu_adam(p, g, m, v, c, step_size, inv_bc2_sqrt, pool)?,
                 Kernels::Generic => {
                     let m2 = (m.affine(c.beta1, 0.0)? + g.affine(1.0 - c.beta1, 0.0)?)?;
                     let v2 = (v.affine(c.beta2, 0.0)? + g.sqr()?.affine(1.0 - c.beta2, 0.0)?)?;
@@ -117,8 +123,12 @@ fn contiguous(t: &Tensor) -> candle_core::Result<Tensor> {
     }
 }
 
+/// Elements per parallel chunk of the Adam pass (below this many a tensor runs on one thread).
+const PAR_CHUNK: usize = 16 * 1024;
+
 /// One fused pass: reads `p, g, m, v`, writes fresh `p', m', v'` (same arithmetic, element for
-/// element, as the generic path, so both give identical bits).
+/// element, as the generic path, so both give identical bits), in chunks side by side on `pool`.
+#[allow(clippy::too_many_arguments)]
 fn cpu_adam(
     p: &Tensor,
     g: &Tensor,
@@ -127,6 +137,7 @@ fn cpu_adam(
     c: AdamConfig,
     step_size: f64,
     inv_bc2_sqrt: f64,
+    pool: Option<&rayon::ThreadPool>,
 ) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
     let (p, g, m, v) = (contiguous(p)?, contiguous(g)?, contiguous(m)?, contiguous(v)?);
     let n = p.elem_count();
@@ -145,7 +156,31 @@ fn cpu_adam(
         let gs = cpu::storage_slice(&sg, lg, "adam gradient")?;
         let ms = cpu::storage_slice(&sm, lm, "adam first moment")?;
         let vs = cpu::storage_slice(&sv, lv, "adam second moment")?;
-        adam_slices(ps, gs, ms, vs, [b1, omb1, b2, omb2, ss, ibc, eps], &mut p2, &mut m2, &mut v2);
+        let k = [b1, omb1, b2, omb2, ss, ibc, eps];
+        match pool {
+            Some(pool) if n > PAR_CHUNK => {
+                use rayon::prelude::*;
+                let (dp, dm, dv) = (p2.spare_capacity_mut(), m2.spare_capacity_mut(), v2.spare_capacity_mut());
+                pool.install(|| {
+                    dp.par_chunks_mut(PAR_CHUNK)
+                        .zip(dm.par_chunks_mut(PAR_CHUNK))
+                        .zip(dv.par_chunks_mut(PAR_CHUNK))
+                        .enumerate()
+                        .for_each(|(i, ((dp, dm), dv))| {
+                            let r = i * PAR_CHUNK..i * PAR_CHUNK + dp.len();
+                            adam_into(&ps[r.clone()], &gs[r.clone()], &ms[r.clone()], &vs[r], k, dp, dm, dv);
+                        })
+                });
+                // SAFETY: the chunks above cover 0..n of each spare capacity (capacity n), and
+                // `adam_into` writes every element of its chunks.
+                unsafe {
+                    p2.set_len(n);
+                    m2.set_len(n);
+                    v2.set_len(n);
+                }
+            }
+            _ => adam_slices(ps, gs, ms, vs, k, &mut p2, &mut m2, &mut v2),
+        }
     }
     let shape = p.shape().clone();
     let dev = p.device();
@@ -154,6 +189,30 @@ fn cpu_adam(
         Tensor::from_vec(m2, shape.clone(), dev)?,
         Tensor::from_vec(v2, shape, dev)?,
     ))
+}
+
+cpu::simd_kernel! {
+    /// [`adam_slices`] into uninitialised chunks of the outputs (the same arithmetic); writes
+    /// every element of `p2`, `m2`, `v2` (each as long as `p`).
+    fn adam_into(
+        p: &[f32],
+        g: &[f32],
+        m: &[f32],
+        v: &[f32],
+        k: [f32; 7],
+        p2: &mut [std::mem::MaybeUninit<f32>],
+        m2: &mut [std::mem::MaybeUninit<f32>],
+        v2: &mut [std::mem::MaybeUninit<f32>],
+    ) {
+        let [b1, omb1, b2, omb2, ss, ibc, eps] = k;
+        for i in 0..p.len() {
+            let mn = m[i] * b1 + g[i] * omb1;
+            let vn = v[i] * b2 + (g[i] * g[i]) * omb2;
+            m2[i].write(mn);
+            v2[i].write(vn);
+            p2[i].write(p[i] - (mn * ss) / (vn.sqrt() * ibc + eps));
+        }
+    }
 }
 
 cpu::simd_kernel! {

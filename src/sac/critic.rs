@@ -22,7 +22,7 @@ impl Critic {
         let mut sizes = vec![obs_dim + act_dim];
         sizes.extend(&cfg.critic_hidden);
         sizes.push(1);
-        let mlp = Mlp::new(vb, &sizes, 2, cfg.activation, kernels)?;
+        let mlp = Mlp::new(vb, &sizes, 2, cfg.activation, kernels)?.with_precision(cfg.matmul);
         Ok(Self { mlp, obs_dim, act_dim })
     }
 

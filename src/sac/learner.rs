@@ -324,13 +324,12 @@ impl Learner {
             Kernels::Generic => losses::RowSplit::blocks(usize::MAX),
         };
 
-        // Critics.
-        let y = losses::critic_target_split(&self.actor, &self.critic_target, batch, &eps_next, alpha, cfg.gamma, &split)?;
-        let c = losses::critic_loss_split(&self.critic, batch, &y, &split)?;
+        // Critics: the target and the loss of each part's rows in one pass.
+        let c = losses::critic_step_split(&self.actor, &self.critic_target, &self.critic, batch, &eps_next, alpha, cfg.gamma, &split)?;
         ensure!(c.loss.is_finite(), "critic loss is {} (update {})", c.loss, self.updates);
         let c_grads = c.grads.flat();
         ensure_finite(&c_grads, "the critic gradients", self.kernels)?;
-        let critic_step = self.opt_critic.propose(&self.critic.mlp.params(), &c_grads)?;
+        let critic_step = self.opt_critic.propose_on(&self.critic.mlp.params(), &c_grads, self.pool.as_deref())?;
         let mut critic = self.critic.clone();
         critic.mlp.set_params(critic_step.params.clone())?;
 
@@ -339,7 +338,7 @@ impl Learner {
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;
-        let actor_step = self.opt_actor.propose(&self.actor.mlp.params(), &a_grads)?;
+        let actor_step = self.opt_actor.propose_on(&self.actor.mlp.params(), &a_grads, self.pool.as_deref())?;
         let mut actor = self.actor.clone();
         actor.mlp.set_params(actor_step.params.clone())?;
 
@@ -366,7 +365,7 @@ impl Learner {
         }
         self.rng_update = rng;
         if self.updates.is_multiple_of(self.cfg.target_update_interval as u64) {
-            self.critic_target.mlp.polyak_from(&self.critic.mlp, self.cfg.tau)?;
+            self.critic_target.mlp.polyak_from_on(&self.critic.mlp, self.cfg.tau, self.pool.as_deref())?;
         }
         self.updates += 1;
         Ok(UpdateStats {

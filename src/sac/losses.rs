@@ -129,6 +129,49 @@ pub fn critic_loss_split(critic: &Critic, batch: &Batch, target: &Tensor, split:
     Ok(CriticLoss { loss: loss as f32, q_mean: (q_sum / (2.0 * b)) as f32, grads: grads.context("empty batch")? })
 }
 
+/// [`critic_target`] and [`critic_loss`] in one pass over the rows (each part computes the
+/// targets of its own rows and then their loss), as the learner runs them: one parallel section
+/// instead of two. The same values as the two calls with the same `split`.
+pub fn critic_step_split(
+    actor: &Actor,
+    target_critic: &Critic,
+    critic: &Critic,
+    batch: &Batch,
+    eps_next: &Tensor,
+    alpha: f64,
+    gamma: f64,
+    split: &RowSplit,
+) -> anyhow::Result<CriticLoss> {
+    let b = batch.len() as f64;
+    let parts = split.map(batch.len(), |part| {
+        let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
+        for rows in split.blocks_of(part) {
+            let batch = batch.rows(rows.start, rows.len())?;
+            let y = critic_target(actor, target_critic, &batch, &eps_next.narrow(0, rows.start, rows.len())?, alpha, gamma)?;
+            let (q, tape) = critic.forward_taped(&batch.obs, &batch.action)?; // [2, b, 1]
+            let diff = q.broadcast_sub(&y.reshape((1, (), 1))?)?;
+            loss += scalar(&diff.sqr()?.sum_all()?)? * 0.5 / b;
+            q_sum += scalar(&q.sum_all()?)?;
+            let g = critic.weight_grads(&tape, &diff.affine(1.0 / b, 0.0)?)?;
+            grads = Some(match grads {
+                None => g,
+                Some(acc) => acc.add(&g, critic.mlp.kernels)?,
+            });
+        }
+        Ok((loss, q_sum, grads.context("empty part")?))
+    })?;
+    let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
+    for (l, q, g) in parts {
+        loss += l;
+        q_sum += q;
+        grads = Some(match grads {
+            None => g,
+            Some(acc) => acc.add(&g, critic.mlp.kernels)?,
+        });
+    }
+    Ok(CriticLoss { loss: loss as f32, q_mean: (q_sum / (2.0 * b)) as f32, grads: grads.context("empty batch")? })
+}
+
 /// Value and gradient of the actor loss.
 pub struct ActorLoss {
     /// `J_pi`.

@@ -19,7 +19,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::kernels::{act_backward, bias_act, col_sum, contiguous, cpu, matmul, Kernels, SMALL_FAN_IN};
-use crate::config::Activation;
+use crate::config::{Activation, MatmulPrecision};
 
 /// One dense layer of every member: `y[e] = x[e] @ weight[e] + bias[e]`.
 #[derive(Debug, Clone)]
@@ -38,6 +38,8 @@ pub struct Mlp {
     pub(crate) activation: Activation,
     pub(crate) members: usize,
     pub(crate) kernels: Kernels,
+    /// Arithmetic of the matmuls (CPU kernels only).
+    pub(crate) precision: MatmulPrecision,
 }
 
 /// What the backward pass needs from a forward pass: the input of every layer
@@ -132,7 +134,17 @@ impl Mlp {
             }
             prev_out = Some(fan_out);
         }
-        Ok(Self { layers, activation, members, kernels })
+        Ok(Self { layers, activation, members, kernels, precision: MatmulPrecision::F32 })
+    }
+
+    /// The same network computing its matmuls with `p` (`sac.matmul`).
+    pub fn with_precision(mut self, p: MatmulPrecision) -> Self {
+        self.precision = p;
+        self
+    }
+
+    pub fn precision(&self) -> MatmulPrecision {
+        self.precision
     }
 
     /// `[in, hidden.., out]`.
@@ -207,7 +219,7 @@ impl Mlp {
                 // A narrow input (observation, action): one fused pass, no matmul.
                 self.small_k_forward(&h, act)?
             } else {
-                bias_act(matmul(&h, &d.weight, self.kernels)?, &d.bias, act, self.kernels)?
+                bias_act(matmul(&h, &d.weight, self.kernels, self.precision)?, &d.bias, act, self.kernels)?
             };
             if taped {
                 inputs.push(h);
@@ -281,18 +293,18 @@ impl Mlp {
             let w = &self.layers[l].weight;
             if weight_grads {
                 // dW = x^T dz (per member)
-                gw[l] = Some(matmul(&x.transpose(1, 2)?, &dz, self.kernels)?);
+                gw[l] = Some(matmul(&x.transpose(1, 2)?, &dz, self.kernels, self.precision)?);
             }
             if l == 0 {
                 if let Some(cols) = input_cols.clone() {
                     // dx[:, :, cols] = dz W[cols, :]^T
                     let wc = w.narrow(1, cols.start, cols.len())?;
-                    d_input = Some(matmul(&dz, &wc.transpose(1, 2)?, self.kernels)?);
+                    d_input = Some(matmul(&dz, &wc.transpose(1, 2)?, self.kernels, self.precision)?);
                 }
                 break;
             }
             // dh = dz W^T, then through the activation that produced h = inputs[l].
-            let dh = matmul(&dz, &w.transpose(1, 2)?, self.kernels)?;
+            let dh = matmul(&dz, &w.transpose(1, 2)?, self.kernels, self.precision)?;
             if l == 1 && weight_grads && input_cols.is_none() && self.small_fan_in() {
                 // Through the first activation straight into layer 0's weight and bias
                 // gradients, in one pass (dz of layer 0 is never stored).
@@ -445,7 +457,7 @@ impl Mlp {
                 let wm = w.get(m)?; // [in, out]
                 if l == 0 {
                     let wc = wm.narrow(0, cols.start, cols.len())?;
-                    let dx = matmul(&dzm, &wc.t()?, self.kernels)?; // [n_m, cols]
+                    let dx = matmul(&dzm, &wc.t()?, self.kernels, self.precision)?; // [n_m, cols]
                     let v = dx.flatten_all()?.to_vec1::<f32>()?;
                     let k = cols.len();
                     for (r, &bidx) in idx[m].iter().enumerate() {
@@ -455,7 +467,7 @@ impl Mlp {
                         }
                     }
                 } else {
-                    let dh = matmul(&dzm, &wm.t()?, self.kernels)?; // [n_m, in]
+                    let dh = matmul(&dzm, &wm.t()?, self.kernels, self.precision)?; // [n_m, in]
                     let xl = contiguous(&tape.inputs[l])?;
                     dh.inplace_op2(&xl, &cpu::ActBackwardGathered { act: self.activation, member: m, idx: &idx[m] })?;
                     dz[m] = Some(dh);
@@ -479,12 +491,17 @@ impl Mlp {
     /// In place on the CPU: `self` must share no storage with other live tensors you read
     /// later (build targets with [`Mlp::deep_clone`]).
     pub fn polyak_from(&mut self, source: &Mlp, tau: f64) -> anyhow::Result<()> {
+        self.polyak_from_on(source, tau, None)
+    }
+
+    /// [`Mlp::polyak_from`] with the CPU pass spread over `pool` (the same bits).
+    pub fn polyak_from_on(&mut self, source: &Mlp, tau: f64, pool: Option<&rayon::ThreadPool>) -> anyhow::Result<()> {
         ensure!(self.sizes() == source.sizes() && self.members == source.members, "polyak: different networks");
         for (t, s) in self.layers.iter_mut().zip(&source.layers) {
             for (tt, ss) in [(&mut t.weight, &s.weight), (&mut t.bias, &s.bias)] {
                 match self.kernels {
                     Kernels::CpuFused if tt.is_contiguous() && ss.is_contiguous() => {
-                        tt.inplace_op2(ss, &cpu::Polyak { tau })?;
+                        tt.inplace_op2(ss, &cpu::Polyak { tau, pool })?;
                     }
                     _ => *tt = (tt.affine(1.0 - tau, 0.0)? + ss.affine(tau, 0.0)?)?,
                 }

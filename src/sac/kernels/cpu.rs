@@ -455,12 +455,13 @@ impl InplaceOp2 for AddAssign {
 }
 
 /// `t <- t (1 - tau) + s tau`, element-wise (same rounding as the generic path's
-/// `t.affine(1 - tau, 0) + s.affine(tau, 0)`).
-pub(crate) struct Polyak {
+/// `t.affine(1 - tau, 0) + s.affine(tau, 0)`), in chunks side by side on `pool` if given.
+pub(crate) struct Polyak<'a> {
     pub tau: f64,
+    pub pool: Option<&'a rayon::ThreadPool>,
 }
 
-impl InplaceOp2 for Polyak {
+impl InplaceOp2 for Polyak<'_> {
     fn name(&self) -> &'static str {
         "polyak"
     }
@@ -471,7 +472,15 @@ impl InplaceOp2 for Polyak {
         }
         let t = slice_mut(s1, l1, "polyak target")?;
         let s = slice(s2, l2, "polyak source")?;
-        polyak_slice(t, s, (1.0 - self.tau) as f32, self.tau as f32);
+        let (keep, take) = ((1.0 - self.tau) as f32, self.tau as f32);
+        const CHUNK: usize = 16 * 1024;
+        match self.pool {
+            Some(pool) if t.len() > CHUNK => {
+                use rayon::prelude::*;
+                pool.install(|| t.par_chunks_mut(CHUNK).zip(s.par_chunks(CHUNK)).for_each(|(t, s)| polyak_slice(t, s, keep, take)));
+            }
+            _ => polyak_slice(t, s, keep, take),
+        }
         Ok(())
     }
 }

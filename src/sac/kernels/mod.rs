@@ -9,8 +9,9 @@ use std::cell::RefCell;
 use anyhow::bail;
 use candle_core::{DType, Device, Tensor};
 
-use crate::config::Activation;
+use crate::config::{Activation, MatmulPrecision};
 
+pub mod amx;
 pub(crate) mod cpu;
 
 /// Layer 0 with at most this many inputs runs as a fused CPU loop ([`Kernels::CpuFused`]).
@@ -49,7 +50,10 @@ pub(crate) fn contiguous(t: &Tensor) -> candle_core::Result<Tensor> {
 /// single-threaded `gemm` call per member on candle's storage, so that the learner alone decides
 /// how an update is spread over threads (candle's own matmul would start its thread pool inside
 /// each of ours); the same arithmetic as candle's matmul with one thread, hence the same bits.
-pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels) -> anyhow::Result<Tensor> {
+///
+/// With `p = Bf16` and AMX present, the products whose shapes pay (`amx::amx_recommended`) run
+/// on the AMX tiles (bf16 inputs, f32 accumulation); the others stay f32.
+pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels, p: MatmulPrecision) -> anyhow::Result<Tensor> {
     if k == Kernels::Generic || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
         return Ok(a.matmul(b)?);
     }
@@ -79,11 +83,20 @@ pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels) -> anyhow::Result<Tenso
             anyhow::ensure!(last(la.start_offset(), a_e, a_r, a_c, m, kk) < av.len(), "matmul lhs view outside its storage");
             anyhow::ensure!(last(lb.start_offset(), b_e, b_r, b_c, kk, n) < bv.len(), "matmul rhs view outside its storage");
         }
+        let use_amx = p == MatmulPrecision::Bf16 && amx::amx_recommended(m, n, kk) && bf16_available();
         for e in 0..members {
             if m * n * kk == 0 {
                 continue;
             }
             let dst = &mut out[e * m * n..(e + 1) * m * n];
+            if use_amx {
+                let (ao, bo) = (la.start_offset() + e * a_e, lb.start_offset() + e * b_e);
+                AMX_SCRATCH.with(|s| {
+                    amx::matmul_strided(m, n, kk, &av[ao..], a_r, a_c, &bv[bo..], b_r, b_c, dst, n, false, &mut s.borrow_mut())
+                })
+                .map_err(|e| anyhow::anyhow!("bf16 matmul {m}x{kk}x{n}: {e}"))?;
+                continue;
+            }
             // SAFETY: the bounds of both views were checked above; `dst` holds m * n values,
             // row-major (column stride 1, row stride n); gemm reads and writes nothing else.
             unsafe {
@@ -113,6 +126,23 @@ pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels) -> anyhow::Result<Tenso
     }
     let shape: Vec<usize> = if rank == 3 { vec![members, m, n] } else { vec![m, n] };
     Ok(Tensor::from_vec(out, shape, a.device())?)
+}
+
+thread_local! {
+    /// Packing buffers of the AMX kernel, one set per thread (the learner's threads each have
+    /// their own), reused across calls.
+    static AMX_SCRATCH: RefCell<amx::AmxScratch> = RefCell::new(amx::AmxScratch::new());
+}
+
+/// Whether bf16 matmuls can run here (AMX, asked for once); a note on stderr the first time
+/// they cannot, since the run then computes in f32.
+pub fn bf16_available() -> bool {
+    static NOTED: std::sync::Once = std::sync::Once::new();
+    let ok = amx::amx_available();
+    if !ok {
+        NOTED.call_once(|| eprintln!("note: sac.matmul = \"bf16\" but this CPU has no usable AMX-BF16: computing in f32"));
+    }
+    ok
 }
 
 /// `act(z + bias)`; `z: [E, B, n]` (consumed: on the CPU it is overwritten), `bias: [E, 1, n]`.

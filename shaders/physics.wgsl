@@ -9,7 +9,7 @@
 // dispatch (measured: 2 ms per dispatch).
 override INTEGRATOR: u32 = 1u;   // 0 euler, 1 rk4
 override REWARD: u32 = 2u;       // 0 r1, 1 r2, 2 r3
-override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate
+override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate, 2 free
 override OBSERVATION: u32 = 0u;  // 0 paper, 1 relative
 override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual
 
@@ -345,9 +345,17 @@ fn advance_at(s: ptr<function, EnvState>, t: vec2f, c: ptr<function, Cables>) ->
     var pv = next;
     if (WORKSPACE == 0u) {
         pv = apply_walls(next.p, next.v);
-    } else if (outside(next.p)) {
+    } else if (WORKSPACE == 1u) {
+        if (outside(next.p)) {
+            terminated = true;
+            pv = apply_walls(next.p, next.v);
+        }
+    } else if (!all_finite4(vec4f(next.p, next.v))) {
+        // free: the episode ends on the last finite state.
         terminated = true;
-        pv = apply_walls(next.p, next.v);
+        pv = PV((*s).p, (*s).v);
+    } else {
+        terminated = outside(next.p);
     }
     (*s).p = pv.p;
     (*s).v = pv.v;

@@ -57,6 +57,10 @@ pub enum Workspace {
     Walls,
     /// Leaving the wall box terminates the episode with `terminate_penalty` subtracted.
     Terminate,
+    /// No walls: the episode terminates (no bootstrap; `terminate_penalty` subtracted, 0 unless
+    /// configured) when the mass leaves `task.free_box` or its state stops being finite. The
+    /// stored state is then the real one (or, if not finite, the last finite one).
+    Free,
 }
 
 /// Observation layout (8 floats either way).
@@ -148,7 +152,9 @@ pub struct TaskConfig {
     pub workspace: Workspace,
     /// Wall box: x in [0.005, 1.5], y in [-0.6, 0.6].
     pub walls: Box2,
-    /// Subtracted from the reward of the step that leaves the box (workspace = terminate).
+    /// The box whose leaving ends an episode of the `free` workspace: |x|, |y| <= 3 m.
+    pub free_box: Box2,
+    /// Subtracted from the reward of the step that leaves the box (workspace = terminate, free).
     pub terminate_penalty: f64,
     pub observation: Observation,
     pub action: ActionMode,
@@ -174,6 +180,7 @@ impl Default for TaskConfig {
             target_box: paper_box,
             workspace: Workspace::Walls,
             walls: Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] },
+            free_box: Box2 { x: [-3.0, 3.0], y: [-3.0, 3.0] },
             terminate_penalty: 100.0,
             observation: Observation::Paper,
             action: ActionMode::Absolute,
@@ -544,7 +551,7 @@ impl Config {
         if r.anchor1 == r.anchor2 {
             return Err("`robot.anchor1` and `robot.anchor2` must differ".into());
         }
-        for (name, b) in [("task.start_box", t.start_box), ("task.target_box", t.target_box), ("task.walls", t.walls)] {
+        for (name, b) in [("task.start_box", t.start_box), ("task.target_box", t.target_box), ("task.walls", t.walls), ("task.free_box", t.free_box)] {
             if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1]) || b.x.iter().chain(b.y.iter()).any(|v| !v.is_finite()) {
                 return Err(format!("`{name}`: each axis must be [lo, hi] with lo <= hi"));
             }

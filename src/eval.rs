@@ -2,7 +2,7 @@
 //! learned policies and classical controllers (`cspr eval --policy` / `--controller pd`).
 use crate::config::{Config, ControlConfig};
 use crate::env::dynamics::{self, Params, V2};
-use crate::env::{rng, BatchedEnv, Input, ACT_DIM, OBS_DIM};
+use crate::env::{rng, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
 use crate::sac::Actor;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
@@ -82,6 +82,9 @@ pub struct SubsetMetrics {
     pub peak_tension: f64,
     /// Fraction of steps with a tension at 0 or t_hi.
     pub at_limit_fraction: f64,
+    /// Fraction of episodes that ended early in a terminal state (terminating workspaces);
+    /// their error is held at its value at the end for the rest of the episode.
+    pub terminated_fraction: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -112,6 +115,9 @@ struct EpisodeAcc {
     last_above: Option<u32>,
     peak_tension: f64,
     at_limit_steps: u64,
+    /// The error at the terminal state, once the episode has terminated (the env has reset
+    /// since: its later steps are not this episode's).
+    ended: Option<f64>,
 }
 
 /// Run every pair of `set` for one full episode on `env` (which must hold `set.len()` envs).
@@ -142,7 +148,11 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         };
         let mut step_sum = 0.0;
         for (i, a) in acc.iter_mut().enumerate() {
-            let e = out.error[i] as f64;
+            let live = a.ended.is_none();
+            let e = a.ended.unwrap_or(out.error[i] as f64);
+            if live && out.flags[i] & FLAG_TERMINATED != 0 {
+                a.ended = Some(e);
+            }
             step_sum += e;
             a.sum_error += e;
             if k >= final_from {
@@ -150,6 +160,9 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             }
             if e >= thr {
                 a.last_above = Some(k);
+            }
+            if !live {
+                continue;
             }
             for j in 0..ACT_DIM {
                 let t = out.tension[ACT_DIM * i + j] as f64;
@@ -218,6 +231,7 @@ fn summarize(idx: &[usize], acc: &[EpisodeAcc], final_errors: &[f64], steps: u32
         settled_fraction: settle.len() as f64 / m,
         peak_tension: idx.iter().map(|&i| acc[i].peak_tension).fold(0.0, f64::max),
         at_limit_fraction: idx.iter().map(|&i| acc[i].at_limit_steps).sum::<u64>() as f64 / (m * steps as f64),
+        terminated_fraction: idx.iter().filter(|&&i| acc[i].ended.is_some()).count() as f64 / m,
     }
 }
 

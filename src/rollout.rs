@@ -41,6 +41,7 @@ pub struct RolloutRow {
 pub fn check_position(p: [f64; 2], cfg: &Config, what: &str) -> Result<(), ConfigError> {
     let (b, name) = match cfg.task.workspace {
         Workspace::Walls | Workspace::Terminate => (cfg.task.walls, "task.walls"),
+        Workspace::Free => (cfg.task.free_box, "task.free_box"),
     };
     if dynamics::outside(V2::from(p), &b) {
         return Err(ConfigError::new(

@@ -113,3 +113,21 @@ fn resolved_config_round_trips_through_toml() {
     let back = Config::from_toml(&c.to_toml(), "round trip").unwrap();
     assert_eq!(c, back);
 }
+
+#[test]
+fn free_configs_differ_from_the_paper_ones_only_in_the_workspace() {
+    use cspr::config::Workspace;
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/");
+    for r in ["r1", "r2", "r3"] {
+        let walls = Config::from_file(std::path::Path::new(&format!("{dir}paper-{r}.toml"))).unwrap();
+        let mut free = Config::from_file(std::path::Path::new(&format!("{dir}paper-free-{r}.toml"))).unwrap();
+        assert_eq!(walls.task.workspace, Workspace::Walls);
+        assert_eq!(free.task.workspace, Workspace::Free);
+        assert_eq!(free.task.terminate_penalty, 0.0, "no penalty unless configured");
+        assert_eq!(free.task.free_box.x, [-3.0, 3.0]);
+        assert_eq!(free.task.free_box.y, [-3.0, 3.0]);
+        free.task.workspace = Workspace::Walls;
+        free.task.terminate_penalty = walls.task.terminate_penalty;
+        assert_eq!(free, walls, "paper-free-{r} and paper-{r} differ beyond the workspace");
+    }
+}

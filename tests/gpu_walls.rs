@@ -196,3 +196,48 @@ fn terminate_workspace_ends_and_resets() {
     }
     assert!(terminated > N / 4, "terminations exercised ({terminated})");
 }
+
+/// The free workspace on the GPU: terminations where and when the reference has them, the real
+/// final state kept (outside the box), no NaN anywhere, the same next episodes.
+#[test]
+fn free_workspace_matches_the_reference() {
+    let Some(ctx) = gpu_common::gpu_or_skip("gpu_walls free") else { return };
+    let mut cfg = Config::default();
+    cfg.task.workspace = Workspace::Free;
+    cfg.task.terminate_penalty = 0.0;
+    let mut g = GpuEnv::with_context(ctx, &cfg, N, GpuEnvOptions::default()).expect("gpu env");
+    let mut c = CpuEnv::new(&cfg, N).expect("cpu env");
+    g.reset(3).expect("reset");
+    let mut r = ChaCha8Rng::seed_from_u64(13);
+    let mut terminated = 0;
+    for step in 0..300 {
+        c.restore(&g.snapshot().expect("snapshot")).expect("restore");
+        // Mostly low tensions: the mass falls out of the box within the run.
+        let a: Vec<f32> = (0..2 * N).map(|_| r.random_range(-1.0f32..-0.6)).collect();
+        let og = g.step(Input::Actions(&a)).expect("gpu step").clone();
+        let oc = c.step(Input::Actions(&a)).expect("cpu step").clone();
+        for i in 0..N {
+            let row = &og.obs[OBS_DIM * i..OBS_DIM * (i + 1)];
+            assert!(row.iter().all(|x| x.is_finite()), "step {step} env {i}: {row:?}");
+            let (fg, fc) = (og.flags[i] & FLAG_TERMINATED, oc.flags[i] & FLAG_TERMINATED);
+            if fg != fc {
+                // Only a crossing within f32 rounding of the box may disagree.
+                let x = og.final_obs[OBS_DIM * i].max(oc.final_obs[OBS_DIM * i]);
+                let near = (x.abs() - 3.0).abs() < 1e-3;
+                assert!(near, "step {step} env {i}: terminated gpu {fg} cpu {fc}");
+                continue;
+            }
+            if fg != 0 {
+                terminated += 1;
+                let f = &og.final_obs[OBS_DIM * i..OBS_DIM * (i + 1)];
+                assert!(f.iter().all(|x| x.is_finite()), "final obs {f:?}");
+                assert!(f[0] > 3.0 || f[0] < -3.0 || f[1].abs() > 3.0, "the real final state, outside the box: {f:?}");
+                assert!((og.reward[i] - oc.reward[i]).abs() <= 1e-4, "terminal reward");
+                for k in 0..OBS_DIM {
+                    assert!((row[k] - oc.obs[OBS_DIM * i + k]).abs() <= 1e-6, "next episode env {i}");
+                }
+            }
+        }
+    }
+    assert!(terminated > N / 4, "terminations exercised ({terminated})");
+}

@@ -577,3 +577,67 @@ fn snapshot_restore_is_exact() {
     let mut small = CpuEnv::new(&cfg, n - 1).unwrap();
     assert!(small.restore(&snap).is_err());
 }
+
+#[test]
+fn free_workspace_ends_outside_its_box_on_the_real_state() {
+    let mut cfg = Config::default();
+    cfg.task.workspace = Workspace::Free;
+    cfg.task.terminate_penalty = 0.0;
+    let mut env = CpuEnv::new(&cfg, 1).unwrap();
+    env.reset_to(&[[1.0, 0.0]], &[[0.5, 0.0]]).unwrap();
+    let prm = *env.params();
+    assert_eq!(prm.walls, cfg.task.free_box, "the free workspace's box");
+    // Zero tension: free fall from x = 1 past the old walls (x = 1.5) to x = 3 after sqrt(4 / g) s.
+    let mut ended = None;
+    for k in 1..=400u32 {
+        let out = env.step(Input::Tensions(&[0.0, 0.0])).unwrap();
+        let x = out.obs[0];
+        if out.flags[0] != 0 {
+            assert_eq!(out.flags[0], FLAG_TERMINATED);
+            let f = out.final_obs[0];
+            assert!(f > 3.0 && f < 3.1, "final position is the real one, just outside the box: {f}");
+            let want = dynamics::reward(out.error[0] as f64, &prm);
+            assert!((out.reward[0] as f64 - want).abs() < 1e-6, "no penalty unless configured");
+            ended = Some(k);
+            break;
+        }
+        assert!(x <= 3.0, "inside until it terminates");
+    }
+    let t = ended.expect("must terminate") as f64 * prm.dt;
+    assert!((t - (2.0 * 2.0 / 9.81f64).sqrt()).abs() < 0.01, "fell for {t} s");
+}
+
+#[test]
+fn free_workspace_stays_finite_through_the_anchors_and_ends_on_a_finite_state() {
+    let mut cfg = Config::default();
+    cfg.task.workspace = Workspace::Free;
+    let prm = Params::from_config(&cfg);
+    let mut r = ChaCha8Rng::seed_from_u64(77);
+    // Starts on and around the anchors (zero cable length), full tensions pulling them in.
+    let mut terminated = 0;
+    for trial in 0..400 {
+        let a = prm.anchors[(trial / 2) % 2];
+        let p = a + V2::new(r.random_range(-1e-6..1e-6), r.random_range(-1e-6..1e-6)) * (trial % 3) as f64;
+        let mut s = EnvState { p, v: V2::new(r.random_range(-2.0..2.0), r.random_range(-2.0..2.0)), ..rest(p, &prm) };
+        // Half the trials pull hard at random, half let the mass fall out of the box.
+        let (lo, hi) = (-1.0, if trial % 2 == 0 { 1.0 } else { -0.7 });
+        for _ in 0..2000 {
+            let act = [r.random_range(lo..hi), r.random_range(lo..hi)];
+            let before = s;
+            let out = dynamics::step(&mut s, act, &prm);
+            let vals = [s.p.x, s.p.y, s.v.x, s.v.y, s.a.x, s.a.y, out.reward, out.error];
+            assert!(vals.iter().all(|x| x.is_finite()), "non-finite after a step from {before:?}: {vals:?}");
+            if out.terminated {
+                terminated += 1;
+                break;
+            }
+        }
+    }
+    assert!(terminated > 0, "some episodes leave the box");
+    // A state that overflows ends the episode on the last finite one.
+    let mut s = EnvState { v: V2::new(f64::MAX, 0.0), ..rest(V2::new(0.5, 0.0), &prm) };
+    let keep = s;
+    let out = dynamics::step_tensions(&mut s, [0.0, 0.0], &prm);
+    assert!(out.terminated);
+    assert_eq!((s.p, s.v), (keep.p, keep.v), "the last finite state is kept");
+}

@@ -29,6 +29,7 @@ pub struct Params {
     pub start_box: Box2,
     pub target_box: Box2,
     pub workspace: Workspace,
+    /// The workspace's box: `task.walls` (walls, terminate) or `task.free_box` (free).
     pub walls: Box2,
     pub terminate_penalty: f64,
     pub observation: Observation,
@@ -57,7 +58,10 @@ impl Params {
             start_box: t.start_box,
             target_box: t.target_box,
             workspace: t.workspace,
-            walls: t.walls,
+            walls: match t.workspace {
+                Workspace::Free => t.free_box,
+                Workspace::Walls | Workspace::Terminate => t.walls,
+            },
             terminate_penalty: t.terminate_penalty,
             observation: t.observation,
             action: t.action,
@@ -309,6 +313,16 @@ pub fn advance(s: &mut EnvState, t: [f64; 2], prm: &Params) -> StepResult {
                 terminated = true;
                 apply_walls(p, v, &prm.walls)
             } else {
+                (p, v)
+            }
+        }
+        Workspace::Free => {
+            if !(p.x.is_finite() && p.y.is_finite() && v.x.is_finite() && v.y.is_finite()) {
+                // The episode ends on the last finite state (what the critic's input can hold).
+                terminated = true;
+                (s.p, s.v)
+            } else {
+                terminated = outside(p, &prm.walls);
                 (p, v)
             }
         }

@@ -87,6 +87,7 @@ pub fn override_constants(prm: &Params, spec: Specialisation) -> Vec<(&'static s
     let workspace = match prm.workspace {
         Workspace::Walls => 0.0,
         Workspace::Terminate => 1.0,
+        Workspace::Free => 2.0,
     };
     let observation = match prm.observation {
         Observation::Paper => 0.0,

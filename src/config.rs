@@ -587,6 +587,18 @@ impl Config {
                 tr.buffer_size, tr.num_envs
             ));
         }
+        if tr.buffer_size < tr.batch_size {
+            return Err(format!(
+                "`train.buffer_size` ({}) is smaller than `train.batch_size` ({}): a batch would repeat transitions",
+                tr.buffer_size, tr.batch_size
+            ));
+        }
+        if (tr.buffer_size as u64) < tr.learning_starts {
+            return Err(format!(
+                "`train.buffer_size` ({}) is smaller than `train.learning_starts` ({}): the random warm-up would overwrite itself",
+                tr.buffer_size, tr.learning_starts
+            ));
+        }
         if tr.log_interval == 0 {
             return Err("`train.log_interval` must be at least 1".into());
         }

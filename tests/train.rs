@@ -212,6 +212,83 @@ fn config_errors_exit_2_and_write_nothing() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("train.bogus"));
     assert!(!dir.exists());
+
+    // A buffer smaller than a batch, or than the random warm-up.
+    for (sets, field) in [
+        (vec!["train.buffer_size=10", "train.batch_size=256", "train.learning_starts=0", "train.num_envs=1"], "train.batch_size"),
+        (vec!["train.buffer_size=300", "train.batch_size=256", "train.learning_starts=1000", "train.num_envs=1"], "train.learning_starts"),
+    ] {
+        let mut c = cspr();
+        c.arg("train").arg("--out").arg(&dir);
+        for s in sets {
+            c.arg("--set").arg(s);
+        }
+        let out = c.output().unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("train.buffer_size") && err.contains(field), "{err}");
+        assert!(!dir.exists());
+    }
+
+    // --threads 0, or more threads than cores.
+    for n in ["0", "100000"] {
+        let out = cspr().args(["train", "--threads", n, "--out"]).arg(&dir).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "--threads {n}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--threads"));
+        assert!(!dir.exists());
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_run_that_cannot_start_writes_nothing() {
+    let root = tmpdir("nostart");
+    let dir = root.join("run");
+    // A learner device this build does not have (the tests never build the cuda feature), and
+    // more environments than the gpu backend (lavapipe: about 2.8M) serves.
+    for set in ["train.device=cuda", "train.num_envs=2000000000"] {
+        let out = cspr().args(["train", "--set", set, "--set", "train.buffer_size=2000000000", "--out"]).arg(&dir).output().unwrap();
+        assert!(!out.status.success(), "{set}: started");
+        assert!(!dir.exists(), "{set}: the run directory was written: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn resume_falls_back_to_the_previous_checkpoint_when_the_latest_is_unreadable() {
+    let root = tmpdir("fallback");
+    let a = root.join("a");
+    let out = train_cmd(&a, RESUME_SETS).output().unwrap();
+    assert!(out.status.success(), "reference run failed: {}", String::from_utf8_lossy(&out.stderr));
+    // A copy whose newest checkpoint is damaged: it must resume from the one before and, being
+    // deterministic, end exactly where the reference did.
+    let c = root.join("c");
+    std::fs::create_dir_all(&c).unwrap();
+    for e in std::fs::read_dir(&a).unwrap() {
+        let e = e.unwrap();
+        let to = c.join(e.file_name());
+        if e.path().is_dir() {
+            std::fs::create_dir_all(&to).unwrap();
+            for f in std::fs::read_dir(e.path()).unwrap() {
+                let f = f.unwrap();
+                std::fs::copy(f.path(), to.join(f.file_name())).unwrap();
+            }
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
+    }
+    let latest = std::fs::read_to_string(c.join("latest")).unwrap();
+    assert_eq!(latest.trim(), "ckpt-000000006000");
+    std::fs::write(c.join("ckpt-000000006000/learner.safetensors"), b"not a safetensors file").unwrap();
+    for f in ["policy.safetensors", "eval.json", "eval_steps.csv"] {
+        std::fs::remove_file(c.join(f)).unwrap();
+    }
+    let out = cspr().arg("train").arg("--resume").arg(&c).stdout(Stdio::null()).stderr(Stdio::piped()).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "resume failed: {err}");
+    assert!(err.contains("could not be loaded") && err.contains("ckpt-000000005600"), "the fallback is said: {err}");
+    assert!(std::fs::read(a.join("policy.safetensors")).unwrap() == std::fs::read(c.join("policy.safetensors")).unwrap());
+    assert_eq!(metrics_without_timing(&a.join("metrics.csv")), metrics_without_timing(&c.join("metrics.csv")));
     let _ = std::fs::remove_dir_all(&root);
 }
 

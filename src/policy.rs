@@ -1,6 +1,7 @@
 //! An exported policy (`policy.safetensors`) as a user loads it: the actor and the metadata it
 //! was written with, among them the whole training config.
 use crate::config::{Config, ConfigError};
+use crate::env::{ACT_DIM, OBS_DIM};
 use crate::sac::Actor;
 use anyhow::{Context, Result};
 use candle_core::Device;
@@ -28,4 +29,42 @@ impl Policy {
         let base = Config::from_toml(text, &source)?;
         Ok(Some(if sets.is_empty() { base } else { base.with_overrides(sets, &source)? }))
     }
+}
+
+/// What `policy.safetensors` carries besides the weights (README, "Policy export"): enough to run
+/// the policy in closed loop with nothing else (robot, step, observation and action maps), and the
+/// whole training config. Values are plain numbers, words, or JSON arrays.
+pub fn metadata(cfg: &Config) -> HashMap<String, String> {
+    let (r, t) = (&cfg.robot, &cfg.task);
+    let arr = |v: [f64; 2]| format!("[{:?}, {:?}]", v[0], v[1]);
+    let word = |s: String| s.to_lowercase();
+    let walls = match t.workspace {
+        crate::config::Workspace::Free => t.free_box,
+        _ => t.walls,
+    };
+    let mut m = HashMap::new();
+    m.insert("format".into(), "cspr-policy-v1".into());
+    m.insert("obs_dim".into(), OBS_DIM.to_string());
+    m.insert("act_dim".into(), ACT_DIM.to_string());
+    m.insert("observation".into(), word(format!("{:?}", t.observation)));
+    m.insert("obs_error_scale".into(), format!("{:?}", t.obs_error_scale));
+    m.insert("action".into(), word(format!("{:?}", t.action)));
+    m.insert("tension_mapping".into(), word(format!("{:?}", r.tension_mapping)));
+    m.insert("t_max".into(), format!("{:?}", r.t_max));
+    m.insert("t_hi".into(), format!("{:?}", r.t_hi()));
+    m.insert("residual_scale".into(), format!("{:?}", t.residual_scale));
+    m.insert("anchor1".into(), arr(r.anchor1));
+    m.insert("anchor2".into(), arr(r.anchor2));
+    m.insert("mass".into(), format!("{:?}", r.mass));
+    m.insert("gravity".into(), arr(r.gravity));
+    m.insert("dt".into(), format!("{:?}", t.dt));
+    m.insert("integrator".into(), word(format!("{:?}", t.integrator)));
+    m.insert("workspace".into(), word(format!("{:?}", t.workspace)));
+    m.insert("workspace_box".into(), format!("[{}, {}]", arr(walls.x), arr(walls.y)));
+    m.insert("episode_steps".into(), t.episode_steps.to_string());
+    m.insert("activation".into(), word(format!("{:?}", cfg.sac.activation)));
+    m.insert("actor_hidden".into(), format!("{:?}", cfg.sac.actor_hidden));
+    m.insert("log_std_bounds".into(), format!("[{:?}, {:?}]", cfg.sac.log_std_min, cfg.sac.log_std_max));
+    m.insert("config".into(), cfg.to_toml());
+    m
 }

@@ -25,7 +25,6 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use state::{StatsRecord, TrainerState};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -396,7 +395,7 @@ impl Trainer {
 
     /// Export the actor with the metadata a user needs to run it elsewhere.
     pub fn export_policy(&self, path: &Path) -> Result<()> {
-        self.learner.export_actor(path, policy_metadata(&self.cfg))
+        self.learner.export_actor(path, crate::policy::metadata(&self.cfg))
     }
 
     /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
@@ -519,22 +518,3 @@ fn write_eval_outputs(dir: &Path, report: &EvalReport, trainer: &Trainer) -> Res
     eval::write_per_step_csv(report, &dir.join("eval_steps.csv"))
 }
 
-/// What `policy.safetensors` carries besides the weights (README: "Policy export").
-pub fn policy_metadata(cfg: &Config) -> HashMap<String, String> {
-    let mut m = HashMap::new();
-    m.insert("format".into(), "cspr-policy-v1".into());
-    m.insert("obs_dim".into(), OBS_DIM.to_string());
-    m.insert("act_dim".into(), ACT_DIM.to_string());
-    m.insert("observation".into(), format!("{:?}", cfg.task.observation).to_lowercase());
-    m.insert("action".into(), format!("{:?}", cfg.task.action).to_lowercase());
-    m.insert("tension_mapping".into(), format!("{:?}", cfg.robot.tension_mapping).to_lowercase());
-    m.insert("t_max".into(), cfg.robot.t_max.to_string());
-    m.insert("t_hi".into(), cfg.robot.t_hi().to_string());
-    m.insert("residual_scale".into(), cfg.task.residual_scale.to_string());
-    m.insert("obs_error_scale".into(), cfg.task.obs_error_scale.to_string());
-    m.insert("activation".into(), format!("{:?}", cfg.sac.activation).to_lowercase());
-    m.insert("actor_hidden".into(), format!("{:?}", cfg.sac.actor_hidden));
-    m.insert("log_std_bounds".into(), format!("[{}, {}]", cfg.sac.log_std_min, cfg.sac.log_std_max));
-    m.insert("config".into(), cfg.to_toml());
-    m
-}

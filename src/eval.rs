@@ -82,6 +82,12 @@ pub struct SubsetMetrics {
     pub peak_tension: f64,
     /// Fraction of steps with a tension at 0 or t_hi.
     pub at_limit_fraction: f64,
+    /// Residual oscillation: the standard deviation of the error over the last `final_fraction`
+    /// of the episode (m), averaged over the episodes.
+    pub final_spread: f64,
+    /// Chatter: the mean absolute change of a cable's tension from one step to the next (N per
+    /// step), over both cables and all steps after the first.
+    pub tension_change: f64,
     /// Fraction of episodes that ended early in a terminal state (terminating workspaces);
     /// their error is held at its value at the end for the rest of the episode.
     pub terminated_fraction: f64,
@@ -94,6 +100,8 @@ pub struct EvalReport {
     pub steps: u32,
     pub dt: f64,
     pub success_threshold: f64,
+    /// The fraction of the episode the final error is averaged over.
+    pub final_fraction: f64,
     pub all: SubsetMetrics,
     /// The targets that can be held at rest.
     pub holdable: SubsetMetrics,
@@ -115,6 +123,11 @@ struct EpisodeAcc {
     last_above: Option<u32>,
     peak_tension: f64,
     at_limit_steps: u64,
+    sum_final_sq: f64,
+    /// The tensions of the step before, and the sum of |change| over steps and cables.
+    last_tension: Option<[f64; 2]>,
+    sum_tension_change: f64,
+    tension_changes: u64,
     /// The error at the terminal state, once the episode has terminated (the env has reset
     /// since: its later steps are not this episode's).
     ended: Option<f64>,
@@ -157,6 +170,7 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             a.sum_error += e;
             if k >= final_from {
                 a.sum_final += e;
+                a.sum_final_sq += e * e;
             }
             if e >= thr {
                 a.last_above = Some(k);
@@ -170,6 +184,11 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             }
             let t0 = out.tension[ACT_DIM * i] as f64;
             let t1 = out.tension[ACT_DIM * i + 1] as f64;
+            if let Some([p0, p1]) = a.last_tension {
+                a.sum_tension_change += (t0 - p0).abs() + (t1 - p1).abs();
+                a.tension_changes += 2;
+            }
+            a.last_tension = Some([t0, t1]);
             let at = |t: f64| t <= limit_tol || t >= prm.t_hi - limit_tol;
             if at(t0) || at(t1) {
                 a.at_limit_steps += 1;
@@ -181,9 +200,18 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
     env.set_record_tension(false);
     let final_n = (steps - final_from) as f64;
     let final_errors: Vec<f64> = acc.iter().map(|a| a.sum_final / final_n).collect();
+    let final_spreads: Vec<f64> = acc
+        .iter()
+        .zip(&final_errors)
+        .map(|(a, &mean)| (a.sum_final_sq / final_n - mean * mean).max(0.0).sqrt())
+        .collect();
     let subset = |keep: &dyn Fn(usize) -> bool| -> SubsetMetrics {
         let idx: Vec<usize> = (0..n).filter(|&i| keep(i)).collect();
-        summarize(&idx, &acc, &final_errors, steps, prm.dt, thr)
+        let mut s = summarize(&idx, &acc, &final_errors, steps, prm.dt, thr);
+        if !idx.is_empty() {
+            s.final_spread = idx.iter().map(|&i| final_spreads[i]).sum::<f64>() / idx.len() as f64;
+        }
+        s
     };
     let all = subset(&|_| true);
     let holdable = subset(&|i| set.holdable[i]);
@@ -193,6 +221,7 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         steps,
         dt: prm.dt,
         success_threshold: thr,
+        final_fraction: cfg.eval.final_fraction,
         all,
         holdable,
         unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
@@ -232,6 +261,9 @@ fn summarize(idx: &[usize], acc: &[EpisodeAcc], final_errors: &[f64], steps: u32
         peak_tension: idx.iter().map(|&i| acc[i].peak_tension).fold(0.0, f64::max),
         at_limit_fraction: idx.iter().map(|&i| acc[i].at_limit_steps).sum::<u64>() as f64 / (m * steps as f64),
         terminated_fraction: idx.iter().filter(|&&i| acc[i].ended.is_some()).count() as f64 / m,
+        final_spread: 0.0,
+        tension_change: idx.iter().map(|&i| acc[i].sum_tension_change).sum::<f64>()
+            / idx.iter().map(|&i| acc[i].tension_changes).sum::<u64>().max(1) as f64,
     }
 }
 
@@ -266,5 +298,15 @@ pub fn format_report(report: &EvalReport) -> String {
         a.peak_tension,
         a.at_limit_fraction * 100.0
     );
+    s += &format!(
+        "  tension change {:.4} N per step; error spread over the final {:.0} %: {:.3} mm (holdable {:.3} mm)\n",
+        a.tension_change,
+        100.0 * report.final_fraction,
+        a.final_spread * 1e3,
+        h.final_spread * 1e3
+    );
+    if a.terminated_fraction > 0.0 {
+        s += &format!("  terminated early: {:.1} % of episodes\n", a.terminated_fraction * 100.0);
+    }
     s
 }

@@ -3,7 +3,7 @@
 //!
 //! Layers, each using only those below it (ARCHITECTURE.md): `config`; `io`; `gpu` (the wgpu
 //! context); `env` (physics, then the batched backends); `sac` + `replay` (the learner);
-//! `device`, `policy`, `eval`, `rollout`, `trainer`, `metrics`, `plot` (orchestration);
+//! `device`, `policy`, `eval`, `rollout`, `trainer`, `tune`, `metrics`, `plot` (orchestration);
 //! `bench`; `cli` (the command line).
 pub mod bench;
 pub mod cli;
@@ -20,3 +20,4 @@ pub mod replay;
 pub mod rollout;
 pub mod sac;
 pub mod trainer;
+pub mod tune;

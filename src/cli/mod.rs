@@ -5,6 +5,7 @@ mod info;
 mod plot;
 mod rollout;
 mod train;
+mod tune_pd;
 
 use crate::config::{Backend, Config, ConfigError, Integrator};
 use crate::policy::Policy;
@@ -31,6 +32,8 @@ enum Cmd {
     Rollout(rollout::Args),
     /// Plot runs: training reward (mean and spread over seeds) and evaluation error per step.
     Plot(plot::Args),
+    /// Search the PD controller's gains on the selection set; report the best on the evaluation set.
+    TunePd(tune_pd::Args),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -46,6 +49,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Eval(a) => eval::run(a),
         Cmd::Rollout(a) => rollout::run(a),
         Cmd::Plot(a) => plot::run(a),
+        Cmd::TunePd(a) => tune_pd::run(a),
         Cmd::Bench { what } => bench::run(what),
     }
 }

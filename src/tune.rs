@@ -1,0 +1,122 @@
+//! The classical yardstick at its best: a grid search over the PD controller's gains (and the
+//! quintic reference's duration) on a selection set of start/target pairs, apart from the
+//! evaluation set the result is then reported on (`cspr tune-pd`).
+//!
+//! A point is kept only if it keeps the precision: success on the holdable targets at least the
+//! default gains', and a final error on them under `eval.success_threshold / 10` (1 mm). Among
+//! those, the best is the one with the lowest mean error over the episode (getting there fast).
+use crate::config::{Backend, Config, ControlConfig, Reference};
+use crate::eval::{self, Driver, EvalReport, EvalSet};
+use anyhow::Result;
+use serde::Serialize;
+
+/// The grid: every omega_n x zeta, for the step reference and for the quintic reference at every
+/// `reference_time`.
+#[derive(Debug, Clone)]
+pub struct PdGrid {
+    pub omega_n: Vec<f64>,
+    pub zeta: Vec<f64>,
+    pub references: Vec<Reference>,
+    pub reference_time: Vec<f64>,
+}
+
+impl PdGrid {
+    /// The controller settings of the grid, `base` for everything else.
+    pub fn points(&self, base: &ControlConfig) -> Vec<ControlConfig> {
+        let mut out = Vec::new();
+        for &reference in &self.references {
+            let times: Vec<f64> = match reference {
+                Reference::Step => vec![base.reference_time],
+                Reference::Quintic => self.reference_time.clone(),
+            };
+            for &reference_time in &times {
+                for &omega_n in &self.omega_n {
+                    for &zeta in &self.zeta {
+                        out.push(ControlConfig { omega_n, zeta, reference, reference_time });
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One grid point's result on the selection set.
+#[derive(Debug, Clone, Serialize)]
+pub struct PdPoint {
+    pub reference: String,
+    pub reference_time: f64,
+    pub omega_n: f64,
+    pub zeta: f64,
+    /// Mean error over the episode, all pairs (m).
+    pub mean_error: f64,
+    pub final_error: f64,
+    pub holdable_final_error: f64,
+    pub holdable_success: f64,
+    /// Mean |tension change| per step (N).
+    pub tension_change: f64,
+    pub at_limit_fraction: f64,
+    /// Keeps the precision (module doc).
+    pub kept: bool,
+}
+
+fn reference_name(r: Reference) -> String {
+    format!("{r:?}").to_lowercase()
+}
+
+/// Evaluates the controller `ctrl` on `set` (a fresh env of `backend`).
+pub fn evaluate_pd(cfg: &Config, ctrl: &ControlConfig, set: &EvalSet, backend: Backend) -> Result<EvalReport> {
+    let mut c = cfg.clone();
+    c.control = ctrl.clone();
+    let mut env = crate::env::make_env(&c, backend, set.len())?;
+    eval::evaluate(&c, env.as_mut(), &Driver::Pd(ctrl), set)
+}
+
+/// Every point of `grid` on `set`, side by side on `threads` threads (each its own env); the
+/// precision bar from `baseline` (the default gains' report on the same set).
+pub fn sweep(cfg: &Config, grid: &PdGrid, set: &EvalSet, backend: Backend, threads: usize, baseline: &EvalReport) -> Result<Vec<PdPoint>> {
+    use rayon::prelude::*;
+    let points = grid.points(&cfg.control);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| anyhow::anyhow!("cannot start {threads} threads: {e}"))?;
+    let bar_final = cfg.eval.success_threshold / 10.0;
+    let bar_success = baseline.holdable.success_rate;
+    pool.install(|| {
+        points
+            .par_iter()
+            .map(|ctrl| {
+                let r = evaluate_pd(cfg, ctrl, set, backend)?;
+                Ok(PdPoint {
+                    reference: reference_name(ctrl.reference),
+                    reference_time: ctrl.reference_time,
+                    omega_n: ctrl.omega_n,
+                    zeta: ctrl.zeta,
+                    mean_error: r.all.mean_error,
+                    final_error: r.all.final_error,
+                    holdable_final_error: r.holdable.final_error,
+                    holdable_success: r.holdable.success_rate,
+                    tension_change: r.all.tension_change,
+                    at_limit_fraction: r.all.at_limit_fraction,
+                    kept: r.holdable.success_rate >= bar_success && r.holdable.final_error < bar_final,
+                })
+            })
+            .collect()
+    })
+}
+
+/// The kept point with the lowest mean error, per reference (step first), as controller settings.
+pub fn best(points: &[PdPoint]) -> Vec<(ControlConfig, &PdPoint)> {
+    let mut out = Vec::new();
+    for (name, reference) in [("step", Reference::Step), ("quintic", Reference::Quintic)] {
+        let b = points
+            .iter()
+            .filter(|p| p.kept && p.reference == name)
+            .min_by(|a, b| a.mean_error.total_cmp(&b.mean_error));
+        if let Some(p) = b {
+            out.push((ControlConfig { omega_n: p.omega_n, zeta: p.zeta, reference, reference_time: p.reference_time }, p));
+        }
+    }
+    out
+}

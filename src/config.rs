@@ -254,6 +254,12 @@ pub struct TrainConfig {
     /// Episode length of the training environments (0: `task.episode_steps`). Shorter training
     /// episodes see more start/target pairs; evaluation always runs `task.episode_steps`.
     pub episode_steps: u32,
+    /// End the run at the first evaluation whose final error on the holdable targets is at most
+    /// this (m) and whose success on them is at least `stop_success` (0: never; the run then
+    /// ends at `total_env_steps` or `max_wall_s`).
+    pub stop_final_error: f64,
+    /// The success on the holdable targets `stop_final_error` also asks for (fraction).
+    pub stop_success: f64,
     /// Threads each gradient update is split over (its rows, CPU learner): 0 for every core this
     /// process may run on; more than that is clamped to it (with a note). For a given count a
     /// run is deterministic; the count changes the order of the gradient sums.
@@ -281,6 +287,8 @@ impl Default for TrainConfig {
             lr_schedule: LrSchedule::Constant,
             lr_final_fraction: 0.1,
             episode_steps: 0,
+            stop_final_error: 0.0,
+            stop_success: 0.0,
             threads: 0,
         }
     }
@@ -301,11 +309,45 @@ pub struct EvalConfig {
     pub hold_margin: f64,
     /// Pairs of the selection set (`train.select_best`), drawn with seed `seed + 1`.
     pub select_episodes: usize,
+    /// The env the evaluations during and after training run on: `train` (the training
+    /// backend), `cpu` (the f64 reference: for a hundred pairs far cheaper than a dispatch per
+    /// step on a software adapter) or `gpu`.
+    pub backend: EvalBackend,
+}
+
+/// Where evaluations run (`eval.backend`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalBackend {
+    /// The training backend (`train.backend`).
+    #[default]
+    Train,
+    Cpu,
+    Gpu,
+}
+
+impl Config {
+    /// The backend evaluations run on (`eval.backend`, resolved).
+    pub fn eval_backend(&self) -> Backend {
+        match self.eval.backend {
+            EvalBackend::Train => self.train.backend,
+            EvalBackend::Cpu => Backend::Cpu,
+            EvalBackend::Gpu => Backend::Gpu,
+        }
+    }
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { episodes: 100, seed: 12345, success_threshold: 0.01, final_fraction: 0.1, hold_margin: 0.0, select_episodes: 50 }
+        Self {
+            episodes: 100,
+            seed: 12345,
+            success_threshold: 0.01,
+            final_fraction: 0.1,
+            hold_margin: 0.0,
+            select_episodes: 50,
+            backend: EvalBackend::Train,
+        }
     }
 }
 
@@ -607,6 +649,9 @@ impl Config {
         }
         if !(tr.max_wall_s >= 0.0) {
             return Err("`train.max_wall_s` must be >= 0".into());
+        }
+        if !(tr.stop_final_error >= 0.0 && tr.stop_final_error.is_finite()) || !(0.0..=1.0).contains(&tr.stop_success) {
+            return Err("`train.stop_final_error` must be >= 0 and `train.stop_success` in [0, 1]".into());
         }
         let e = &self.eval;
         if e.episodes == 0 || e.select_episodes == 0 {

@@ -10,7 +10,7 @@ pub fn open(which: LearnerDevice) -> Result<Device> {
         LearnerDevice::Cpu => Ok(Device::Cpu),
         LearnerDevice::Cuda => {
             if cfg!(feature = "cuda") {
-                Device::new_cuda(0).context("train.device = \"cuda\": cannot open CUDA device 0")
+                Device::new_cuda(0).context("cannot open CUDA device 0 (train.device = \"cuda\" / --device cuda)")
             } else {
                 anyhow::bail!("train.device = \"cuda\" but this cspr was built without the `cuda` feature (cargo build --release --features cuda)")
             }

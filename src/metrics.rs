@@ -28,6 +28,11 @@ pub struct MetricsRow {
     pub eval_mean_error: Option<f64>,
     pub eval_final_error: Option<f64>,
     pub eval_success: Option<f64>,
+    /// Final error and success of the latest evaluation on the holdable targets.
+    #[serde(default)]
+    pub eval_holdable_final_error: Option<f64>,
+    #[serde(default)]
+    pub eval_holdable_success: Option<f64>,
     /// Latest score on the selection set (holdable final error + mean error, m; lower is better).
     pub select_score: Option<f64>,
     /// Env steps of the policy kept as the best so far.

@@ -85,20 +85,55 @@ pub fn plot_runs(dirs: &[PathBuf], out: &Path) -> Result<()> {
     for r in &runs {
         groups.entry(r.group.clone()).or_default().push(r);
     }
+    let reward_bands: Vec<Band> = groups
+        .iter()
+        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.reward).collect::<Vec<_>>())))
+        .collect();
+    let error_bands: Vec<Band> = groups
+        .iter()
+        .filter(|(_, runs)| runs.iter().all(|r| !r.eval_error.is_empty()))
+        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.eval_error).collect::<Vec<_>>())))
+        .collect();
+    let panels = [
+        Panel { title: "Training reward (mean ± std over runs)".into(), xlabel: "environment steps".into(), ylabel: "mean reward per step".into(), bands: reward_bands, log_y: false, y_scale: 1.0 },
+        Panel { title: "Evaluation error during the episode".into(), xlabel: "time in episode (s)".into(), ylabel: "mean distance to target (mm)".into(), bands: error_bands, log_y: true, y_scale: 1e3 },
+    ];
+    figure(out, &panels)
+}
+
+/// One curve of a panel: its name, how many runs it averages, and (x, mean, std) points.
+pub type Band = (String, usize, Vec<(f64, f64, f64)>);
+
+/// One chart of a figure.
+pub struct Panel {
+    pub title: String,
+    pub xlabel: String,
+    pub ylabel: String,
+    pub bands: Vec<Band>,
+    pub log_y: bool,
+    /// Factor on the y values (1e3: metres to millimetres).
+    pub y_scale: f64,
+}
+
+/// The panels side by side in one PNG or SVG (by `out`'s extension), written atomically.
+pub fn figure(out: &Path, panels: &[Panel]) -> Result<()> {
+    if panels.is_empty() {
+        bail!("a figure needs at least one panel");
+    }
     // ab_glyph needs the font registered once; a second registration is harmless.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let size = (1500u32, 560u32);
+    let size = (750 * panels.len() as u32, 560u32);
     let tmp = out.with_extension(format!("tmp.{ext}"));
     match ext.as_str() {
         "png" => {
             let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-            draw(&root, &groups)?;
+            draw(&root, panels)?;
             root.present().map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
         }
         "svg" => {
             let root = SVGBackend::new(&tmp, size).into_drawing_area();
-            draw(&root, &groups)?;
+            draw(&root, panels)?;
             root.present().map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
         }
         _ => bail!("--out must end in .png or .svg, got {}", out.display()),
@@ -107,24 +142,41 @@ pub fn plot_runs(dirs: &[PathBuf], out: &Path) -> Result<()> {
     Ok(())
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, groups: &BTreeMap<String, Vec<&RunCurves>>) -> Result<()>
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel]) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (left, right) = root.split_horizontally(760);
-    let reward_bands: Vec<(String, usize, Vec<(f64, f64, f64)>)> = groups
-        .iter()
-        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.reward).collect::<Vec<_>>())))
-        .collect();
-    let error_bands: Vec<(String, usize, Vec<(f64, f64, f64)>)> = groups
-        .iter()
-        .filter(|(_, runs)| runs.iter().all(|r| !r.eval_error.is_empty()))
-        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.eval_error).collect::<Vec<_>>())))
-        .collect();
-    panel(&left, "Training reward (mean ± std over runs)", "environment steps", "mean reward per step", &reward_bands, false, 1.0)?;
-    panel(&right, "Evaluation error during the episode", "time in episode (s)", "mean distance to target (mm)", &error_bands, true, 1e3)?;
+    for (area, p) in root.split_evenly((1, panels.len())).iter().zip(panels) {
+        panel(area, &p.title, &p.xlabel, &p.ylabel, &p.bands, p.log_y, p.y_scale)?;
+    }
     Ok(())
+}
+
+/// The scaling study's figure: final error on the holdable targets against wall time, one curve
+/// per cell (mean and spread over its seeds).
+pub fn plot_study(rows: &[crate::bench::train::StudyRow], out: &Path) -> Result<()> {
+    let mut cells: BTreeMap<String, Vec<Vec<(f64, f64)>>> = BTreeMap::new();
+    for r in rows {
+        let name: Vec<String> = r.cell.iter().map(|(k, v)| format!("{}={v}", k.rsplit('.').next().unwrap_or(k))).collect();
+        let curve: Vec<(f64, f64)> = read_metrics(&r.dir.join("metrics.csv"))?
+            .iter()
+            .filter_map(|m| m.eval_holdable_final_error.map(|e| (m.wall_s, e)))
+            .collect();
+        cells.entry(name.join(" ")).or_default().push(curve);
+    }
+    let bands: Vec<Band> = cells.iter().map(|(k, cs)| (k.clone(), cs.len(), band(&cs.iter().collect::<Vec<_>>()))).collect();
+    figure(
+        out,
+        &[Panel {
+            title: "Scaling study: quality against wall time".into(),
+            xlabel: "wall time (s)".into(),
+            ylabel: "final error, holdable targets (mm)".into(),
+            bands,
+            log_y: true,
+            y_scale: 1e3,
+        }],
+    )
 }
 
 fn panel<DB: DrawingBackend>(

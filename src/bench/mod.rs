@@ -1,8 +1,10 @@
 //! Benchmarks (`cspr bench`, `cargo bench`) and the hooks they need, kept out of the production
 //! types: [`env`] (environment steps per second, the GPU kernel alone through
-//! `shaders/bench.wgsl`), [`sac`] (updates per second against the matmul ceiling).
+//! `shaders/bench.wgsl`), [`sac`] (updates per second against the matmul ceiling), [`train`]
+//! (the scaling study: wall time to a quality threshold over a grid of configs).
 pub mod env;
 pub mod sac;
+pub mod train;
 
 /// Nanoseconds all threads of this process have run on a CPU (Linux schedstat), if available.
 pub fn process_cpu_ns() -> Option<u64> {

@@ -42,6 +42,28 @@ pub(super) enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The scaling study: short trainings over a grid of configs, wall time to a quality threshold.
+    Train {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// An axis of the grid: --grid train.num_envs=16,32,64 (repeatable; every combination runs).
+        #[arg(long = "grid", value_name = "KEY=V1,V2,...")]
+        grid: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        seeds: Vec<u64>,
+        /// The threshold: final error on the holdable targets (m)...
+        #[arg(long, default_value_t = 0.01)]
+        final_error: f64,
+        /// ... and success on them.
+        #[arg(long, default_value_t = 0.95)]
+        success: f64,
+        /// Wall-time budget of each run (s).
+        #[arg(long, default_value_t = 120.0)]
+        max_wall: f64,
+        /// Where the runs go; study.jsonl, study.md and study.png are written there.
+        #[arg(long, default_value = "runs/scaling")]
+        out: std::path::PathBuf,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -83,6 +105,24 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
                 .collect();
             let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, precisions, updates };
             crate::bench::sac::bench_sac(&spec, &dev, json, &mut lock)
+        }
+        BenchCmd::Train { cfg, grid, seeds, final_error, success, max_wall, out } => {
+            use crate::bench::train::{self, Axis, StudySpec};
+            let (base, name) = cfg.load()?;
+            let axes = grid.iter().map(|g| Axis::parse(g)).collect::<Result<Vec<_>, _>>()?;
+            if !(final_error > 0.0 && (0.0..=1.0).contains(&success) && max_wall > 0.0) {
+                return Err(ConfigError::new("--final-error/--success/--max-wall", "need a positive error, a success in [0, 1] and a positive budget").into());
+            }
+            if out.join("study.jsonl").exists() {
+                return Err(ConfigError::new("--out", format!("{} already holds a study", out.display())).into());
+            }
+            let spec = StudySpec { axes, seeds, final_error, success, max_wall_s: max_wall, out: out.clone() };
+            let rows = train::run_study(&base, &name, &spec, &mut lock)?;
+            let md = train::table(&rows);
+            crate::io::write_atomic(&out.join("study.md"), md.as_bytes())?;
+            crate::plot::plot_study(&rows, &out.join("study.png"))?;
+            eprint!("{md}");
+            Ok(())
         }
     }?;
     lock.flush()?;

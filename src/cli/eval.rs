@@ -40,7 +40,7 @@ pub(super) fn run(a: Args) -> Result<()> {
         return Err(ConfigError::new("--episodes", "must be at least 1").into());
     }
     let set = EvalSet::from_config(&cfg, episodes, a.seed.unwrap_or(cfg.eval.seed));
-    let backend = a.backend.map(Backend::from).unwrap_or(cfg.train.backend);
+    let backend = a.backend.map(Backend::from).unwrap_or(cfg.eval_backend());
     let mut env = crate::env::make_env(&cfg, backend, episodes)?;
     let driver = match (&policy, a.controller) {
         (Some(p), _) => Driver::Policy { actor: &p.actor, device: &device },

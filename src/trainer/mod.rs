@@ -153,10 +153,10 @@ impl Trainer {
         let seed = cfg.train.seed;
         let mut env = env::make_env(&train_env_config(&cfg), cfg.train.backend, n)?;
         let eval_set = EvalSet::from_config(&cfg, cfg.eval.episodes, cfg.eval.seed);
-        let eval_env = env::make_env(&cfg, cfg.train.backend, eval_set.len())?;
+        let eval_env = env::make_env(&cfg, cfg.eval_backend(), eval_set.len())?;
         let select = if cfg.train.select_best {
             let set = EvalSet::from_config(&cfg, cfg.eval.select_episodes, cfg.eval.seed.wrapping_add(1));
-            let env = env::make_env(&cfg, cfg.train.backend, set.len())?;
+            let env = env::make_env(&cfg, cfg.eval_backend(), set.len())?;
             Some((set, env))
         } else {
             None
@@ -306,6 +306,7 @@ impl Trainer {
         self.st.times.eval += t.elapsed().as_secs_f64();
         if !selection {
             self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
+            self.st.last_eval_holdable = Some((report.holdable.final_error, report.holdable.success_rate));
         }
         Ok(report)
     }
@@ -351,6 +352,8 @@ impl Trainer {
             eval_mean_error: self.st.last_eval.map(|e| e.0),
             eval_final_error: self.st.last_eval.map(|e| e.1),
             eval_success: self.st.last_eval.map(|e| e.2),
+            eval_holdable_final_error: self.st.last_eval_holdable.map(|e| e.0),
+            eval_holdable_success: self.st.last_eval_holdable.map(|e| e.1),
             select_score: self.st.last_select,
             best_env_steps: self.st.best.map(|b| b.1),
             invalid_actions: iv.invalid,
@@ -405,16 +408,23 @@ impl Trainer {
         let start = Instant::now();
         let wall0 = self.st.wall_s;
         let max_wall = self.cfg.train.max_wall_s;
-        while self.st.env_steps < total {
+        while self.st.env_steps < total && !self.st.stopped_early {
             self.iterate()?;
             self.st.wall_s = wall0 + start.elapsed().as_secs_f64();
             if self.st.env_steps >= self.st.next_eval {
                 while self.st.next_eval <= self.st.env_steps {
                     self.st.next_eval += self.cfg.train.eval_interval;
                 }
-                self.evaluate()?;
+                let r = self.evaluate()?;
                 if self.cfg.train.select_best {
                     self.select()?;
+                }
+                let tc = &self.cfg.train;
+                if tc.stop_final_error > 0.0
+                    && r.holdable.final_error <= tc.stop_final_error
+                    && r.holdable.success_rate >= tc.stop_success
+                {
+                    self.st.stopped_early = true;
                 }
             }
             if self.st.env_steps >= self.st.next_log {
@@ -430,7 +440,7 @@ impl Trainer {
                 }
                 self.checkpoint()?;
             }
-            if max_wall > 0.0 && self.st.wall_s >= max_wall {
+            if (max_wall > 0.0 && self.st.wall_s >= max_wall) || self.st.stopped_early {
                 break;
             }
         }

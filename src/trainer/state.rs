@@ -48,6 +48,12 @@ pub(super) struct TrainerState {
     pub(super) rng_word_pos: String,
     pub(super) last_stats: Option<StatsRecord>,
     pub(super) last_eval: Option<(f64, f64, f64)>,
+    /// Final error and success of the last evaluation on the holdable targets.
+    #[serde(default)]
+    pub(super) last_eval_holdable: Option<(f64, f64)>,
+    /// An evaluation met `train.stop_final_error` / `stop_success`: the run ends.
+    #[serde(default)]
+    pub(super) stopped_early: bool,
     pub(super) last_select: Option<f64>,
     /// Selection score and env steps of the best policy so far (`train.select_best`).
     pub(super) best: Option<(f64, u64)>,
@@ -94,6 +100,8 @@ impl TrainerState {
             rng_word_pos: "0".into(),
             last_stats: None,
             last_eval: None,
+            last_eval_holdable: None,
+            stopped_early: false,
             last_select: None,
             best: None,
             last_log_wall: 0.0,

@@ -11,7 +11,7 @@ override INTEGRATOR: u32 = 1u;   // 0 euler, 1 rk4
 override REWARD: u32 = 2u;       // 0 r1, 1 r2, 2 r3
 override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate, 2 free
 override OBSERVATION: u32 = 0u;  // 0 paper, 1 relative
-override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual
+override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual, 2 pd_residual
 
 // The constants of one robot and task (src/env/gpu/layout.rs `GpuParams`, same layout: a test
 // checks every offset). Derived values (inv_mass, half_dt, ...) are computed once in f64.
@@ -209,18 +209,30 @@ fn compensating_tensions_at(c: Cables) -> vec2f {
     return clamp(s.t, vec2f(0.0), vec2f(prm.t_hi));
 }
 
-// Tensions (N) for a sanitized normalized action at position p, per `task.action`.
-fn tensions(action: vec2f, p: vec2f) -> vec2f {
-    return tensions_at(action, cables(p));
+// The PD controller's tensions toward p_d at rest (step reference, prm.kp / prm.kd: control.wgsl):
+// the base of the pd_residual action (src/env/action.rs).
+fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
+    let a_d = desired_acceleration(p, v, p_d, vec2f(0.0), vec2f(0.0), pd_gains());
+    return box_lsq_tensions(cable_units(p), required_force(a_d), prm.t_hi);
 }
 
-fn tensions_at(action: vec2f, c: Cables) -> vec2f {
+// Tensions (N) for a sanitized normalized action at state s, per `task.action` (src/env/action.rs).
+fn tensions(action: vec2f, s: EnvState) -> vec2f {
+    return tensions_at(action, s, cables(s.p));
+}
+
+fn tensions_at(action: vec2f, s: EnvState, c: Cables) -> vec2f {
     if (ACTION_MODE == 0u) {
         return vec2f(tension_from_action(action.x), tension_from_action(action.y));
     }
-    let base = compensating_tensions_at(c);
-    let s = prm.residual_scale * prm.t_scale;
-    return clamp(base + s * action, vec2f(0.0), vec2f(prm.t_hi));
+    var base: vec2f;
+    if (ACTION_MODE == 1u) {
+        base = compensating_tensions_at(c);
+    } else {
+        base = pd_residual_base(s.p, s.v, s.p_d);
+    }
+    let k = prm.residual_scale * prm.t_scale;
+    return clamp(base + k * action, vec2f(0.0), vec2f(prm.t_hi));
 }
 
 // The paper's Euler step (eq. 7-8): both updates use the old velocity and acceleration.
@@ -381,7 +393,7 @@ fn env_step(s: ptr<function, EnvState>, action: vec2f) -> StepResult {
 fn env_step_at(s: ptr<function, EnvState>, action: vec2f, c: ptr<function, Cables>) -> StepResult {
     let a0 = sanitize_action(action.x);
     let a1 = sanitize_action(action.y);
-    let t = tensions_at(vec2f(a0.value, a1.value), *c);
+    let t = tensions_at(vec2f(a0.value, a1.value), *s, *c);
     var r = advance_at(s, t, c);
     r.invalid_action = a0.bad || a1.bad;
     return r;

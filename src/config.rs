@@ -82,6 +82,11 @@ pub enum ActionMode {
     /// Residual around the gravity-compensating (static) tensions at the current position:
     /// t = clamp(t_static(p) + residual_scale * t_hi / 2 * a, 0, t_hi).
     Residual,
+    /// Residual around the PD controller's tensions (`control.omega_n`, `control.zeta`, step
+    /// reference toward the target): t = clamp(t_pd(p, v, p_d) + residual_scale * t_hi / 2 * a,
+    /// 0, t_hi). The policy learns a correction of a classical controller (residual RL).
+    #[serde(rename = "pd_residual")]
+    PdResidual,
 }
 
 /// An axis-aligned box, `x = [lo, hi]`, `y = [lo, hi]` (metres, x down).

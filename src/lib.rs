@@ -17,6 +17,7 @@ pub mod metrics;
 pub mod plot;
 pub mod policy;
 pub mod replay;
+pub mod report;
 pub mod rollout;
 pub mod sac;
 pub mod trainer;

@@ -37,7 +37,10 @@ impl Policy {
 pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     let (r, t) = (&cfg.robot, &cfg.task);
     let arr = |v: [f64; 2]| format!("[{:?}, {:?}]", v[0], v[1]);
-    let word = |s: String| s.to_lowercase();
+    // The config's own (serde) spelling of an enum value: "pd_residual", "rk4", ...
+    fn word<T: serde::Serialize>(v: &T) -> String {
+        serde_json::to_value(v).ok().and_then(|j| j.as_str().map(String::from)).unwrap_or_default()
+    }
     let walls = match t.workspace {
         crate::config::Workspace::Free => t.free_box,
         _ => t.walls,
@@ -46,23 +49,25 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     m.insert("format".into(), "cspr-policy-v1".into());
     m.insert("obs_dim".into(), OBS_DIM.to_string());
     m.insert("act_dim".into(), ACT_DIM.to_string());
-    m.insert("observation".into(), word(format!("{:?}", t.observation)));
+    m.insert("observation".into(), word(&t.observation));
     m.insert("obs_error_scale".into(), format!("{:?}", t.obs_error_scale));
-    m.insert("action".into(), word(format!("{:?}", t.action)));
-    m.insert("tension_mapping".into(), word(format!("{:?}", r.tension_mapping)));
+    m.insert("action".into(), word(&t.action));
+    m.insert("tension_mapping".into(), word(&r.tension_mapping));
     m.insert("t_max".into(), format!("{:?}", r.t_max));
     m.insert("t_hi".into(), format!("{:?}", r.t_hi()));
     m.insert("residual_scale".into(), format!("{:?}", t.residual_scale));
+    m.insert("pd_kp".into(), format!("{:?}", cfg.control.omega_n * cfg.control.omega_n));
+    m.insert("pd_kd".into(), format!("{:?}", 2.0 * cfg.control.zeta * cfg.control.omega_n));
     m.insert("anchor1".into(), arr(r.anchor1));
     m.insert("anchor2".into(), arr(r.anchor2));
     m.insert("mass".into(), format!("{:?}", r.mass));
     m.insert("gravity".into(), arr(r.gravity));
     m.insert("dt".into(), format!("{:?}", t.dt));
-    m.insert("integrator".into(), word(format!("{:?}", t.integrator)));
-    m.insert("workspace".into(), word(format!("{:?}", t.workspace)));
+    m.insert("integrator".into(), word(&t.integrator));
+    m.insert("workspace".into(), word(&t.workspace));
     m.insert("workspace_box".into(), format!("[{}, {}]", arr(walls.x), arr(walls.y)));
     m.insert("episode_steps".into(), t.episode_steps.to_string());
-    m.insert("activation".into(), word(format!("{:?}", cfg.sac.activation)));
+    m.insert("activation".into(), word(&cfg.sac.activation));
     m.insert("actor_hidden".into(), format!("{:?}", cfg.sac.actor_hidden));
     m.insert("log_std_bounds".into(), format!("[{:?}, {:?}]", cfg.sac.log_std_min, cfg.sac.log_std_max));
     m.insert("config".into(), cfg.to_toml());

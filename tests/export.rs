@@ -132,18 +132,56 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
         let e = units(p);
         [(e[0][0] * t[0] + e[1][0] * t[1]) / mass + g[0], (e[0][1] * t[0] + e[1][1] * t[1]) / mass + g[1]]
     };
-    let tensions = |act: [f64; 2], p: [f64; 2]| -> [f64; 2] {
+    // README: min |t1 e1 + t2 e2 - f|^2 over 0 <= t_i <= t_hi: the unconstrained solution if it
+    // exists (|det| > 1e-12 |e1| |e2|) and lies in the box, else the best of the four edges.
+    let box_lsq = |e: [[f64; 2]; 2], f: [f64; 2]| -> [f64; 2] {
+        let res = |t: [f64; 2]| (0..2).map(|i| (e[0][i] * t[0] + e[1][i] * t[1] - f[i]).powi(2)).sum::<f64>();
+        let edge = |ef: [f64; 2], tf: f64, eg: [f64; 2]| -> f64 {
+            let n2 = eg[0] * eg[0] + eg[1] * eg[1];
+            if n2 > 0.0 { ((eg[0] * (f[0] - ef[0] * tf) + eg[1] * (f[1] - ef[1] * tf)) / n2).clamp(0.0, t_hi) } else { 0.0 }
+        };
+        let (mut best, mut best_r) = ([0.0, 0.0], f64::INFINITY);
+        let det = e[0][0] * e[1][1] - e[1][0] * e[0][1];
+        let scale = (e[0][0].hypot(e[0][1])) * (e[1][0].hypot(e[1][1]));
+        if det.abs() > 1e-12 * scale {
+            let t = [(f[0] * e[1][1] - e[1][0] * f[1]) / det, (e[0][0] * f[1] - f[0] * e[0][1]) / det];
+            if t.iter().all(|&x| (0.0..=t_hi).contains(&x)) {
+                best = t;
+                best_r = res(t);
+            }
+        }
+        for t in [
+            [0.0, edge(e[0], 0.0, e[1])],
+            [t_hi, edge(e[0], t_hi, e[1])],
+            [edge(e[1], 0.0, e[0]), 0.0],
+            [edge(e[1], t_hi, e[0]), t_hi],
+        ] {
+            if res(t) < best_r {
+                best = t;
+                best_r = res(t);
+            }
+        }
+        best
+    };
+    let tensions = |act: [f64; 2], p: [f64; 2], v: [f64; 2]| -> [f64; 2] {
         if s("action") == "absolute" {
             return act.map(|a| t_hi / 2.0 * (a + 1.0));
         }
-        // t_static: [e1 e2] t = -m g, each clipped to [0, t_hi] ([t_hi, t_hi] where singular).
         let e = units(p);
-        let det = e[0][0] * e[1][1] - e[1][0] * e[0][1];
-        let base = if det.abs() < 1e-12 {
-            [t_hi, t_hi]
+        let base = if s("action") == "pd_residual" {
+            // The PD controller's tensions: f = m (Kp (p_d - p) - Kd v - g), allocated by box_lsq.
+            let (kp, kd) = (num("pd_kp"), num("pd_kd"));
+            let f = [0, 1].map(|i| mass * (kp * (target[i] - p[i]) - kd * v[i] - g[i]));
+            box_lsq(e, f)
         } else {
-            let f = [-mass * g[0], -mass * g[1]];
-            [(f[0] * e[1][1] - e[1][0] * f[1]) / det, (e[0][0] * f[1] - f[0] * e[0][1]) / det].map(|t| t.clamp(0.0, t_hi))
+            // t_static: [e1 e2] t = -m g, each clipped to [0, t_hi] ([t_hi, t_hi] where singular).
+            let det = e[0][0] * e[1][1] - e[1][0] * e[0][1];
+            if det.abs() < 1e-12 {
+                [t_hi, t_hi]
+            } else {
+                let f = [-mass * g[0], -mass * g[1]];
+                [(f[0] * e[1][1] - e[1][0] * f[1]) / det, (e[0][0] * f[1] - f[0] * e[0][1]) / det].map(|t| t.clamp(0.0, t_hi))
+            }
         };
         let k = num("residual_scale") * t_hi / 2.0;
         [(base[0] + k * act[0]).clamp(0.0, t_hi), (base[1] + k * act[1]).clamp(0.0, t_hi)]
@@ -175,7 +213,7 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
     let mut a = g.clone().try_into().unwrap(); // the acceleration observed at a reset: g
     let mut out = Vec::new();
     for _ in 0..steps {
-        let t = tensions(policy(&observe(p, v, a)), p);
+        let t = tensions(policy(&observe(p, v, a)), p, v);
         let (np, nv) = if s("integrator") == "rk4" {
             let (k1p, k1v) = (v, accel(p, t));
             let (k2p, k2v) = (add(v, k1v, dt / 2.0), accel(add(p, k1p, dt / 2.0), t));
@@ -198,8 +236,14 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
 fn the_documented_closed_loop_matches_cspr_rollout() {
     let dir = tempfile::tempdir().unwrap();
     let paper = Config::from_file(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/paper-r3.toml"))).unwrap();
-    // fast.toml: relative observation (error x30), residual action; paper-r3: eq. 10 as is.
-    for (name, cfg) in [("fast", Config::embedded_default().unwrap()), ("paper", paper)] {
+    // fast.toml: relative observation (error x30), residual action; paper-r3: eq. 10 as is; and
+    // the residual around the PD controller.
+    let mut pd = Config::embedded_default().unwrap();
+    pd.task.action = cspr::config::ActionMode::PdResidual;
+    pd.task.residual_scale = 0.2;
+    pd.control.omega_n = 12.0;
+    pd.control.zeta = 0.8;
+    for (name, cfg) in [("fast", Config::embedded_default().unwrap()), ("paper", paper), ("pd_residual", pd)] {
         let mut sac = cfg.sac.clone();
         sac.actor_hidden = vec![32, 32];
         let mut cfg = cfg;
@@ -229,7 +273,10 @@ fn the_documented_closed_loop_matches_cspr_rollout() {
         let mine = documented_closed_loop(&std::fs::read(&path).unwrap(), start, target, steps);
         assert_eq!(rows.len(), steps);
         let worst = rows.iter().zip(&mine).map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs())).fold(0.0, f64::max);
-        assert!(worst < 1e-4, "{name}: the documented loop strays {worst} m from cspr rollout");
+        if worst >= 1e-4 {
+            let k = rows.iter().zip(&mine).position(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()) > 1e-6).unwrap_or(0);
+            panic!("{name}: the documented loop strays {worst} m from cspr rollout; first at step {k}: {:?} vs {:?}", &rows[k.saturating_sub(1)..k + 2], &mine[k.saturating_sub(1)..k + 2]);
+        }
         let moved = (rows[steps - 1][0] - start[0]).abs() + (rows[steps - 1][1] - start[1]).abs();
         assert!(moved > 1e-3, "{name}: the policy must move the mass for the test to mean anything");
     }

@@ -127,6 +127,7 @@ fn wgsl_mirrors_the_rust_functions_name_for_name() {
         ("src/env/dynamics.rs", include_str!("../src/env/dynamics.rs")),
         ("src/env/rng.rs", include_str!("../src/env/rng.rs")),
         ("src/env/control.rs", include_str!("../src/env/control.rs")),
+        ("src/env/action.rs", include_str!("../src/env/action.rs")),
     ];
     let mut missing = Vec::new();
     for (file, src) in files {

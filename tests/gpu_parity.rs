@@ -305,18 +305,25 @@ fn constant_tensions_with_walls_rk4() {
     constant_tensions_windowed(Integrator::Rk4);
 }
 
-/// The other task choices: relative observation (with a scaled error), residual actions, the
-/// `half` tension mapping, rewards r1 and r2; windowed over 600 steps like the random-action
-/// episode. Every observation component is compared (the relative error scaled back).
+/// The other task choices: relative observation (with a scaled error), residual actions (around
+/// the gravity-compensating tensions, and around the PD controller), the `half` tension mapping,
+/// rewards r1, r2 and r3; windowed over 600 steps like the random-action episode. Every
+/// observation component is compared (the relative error scaled back).
 #[test]
 fn other_task_modes() {
     use cspr::config::{ActionMode, Observation, Reward, TensionMapping};
     let Some(ctx) = gpu_common::gpu_or_skip("gpu_parity other task modes") else { return };
-    for (reward, integrator) in [(Reward::R1, Integrator::Rk4), (Reward::R2, Integrator::Euler)] {
+    for (reward, integrator, action) in [
+        (Reward::R1, Integrator::Rk4, ActionMode::Residual),
+        (Reward::R2, Integrator::Euler, ActionMode::Residual),
+        (Reward::R3, Integrator::Rk4, ActionMode::PdResidual),
+    ] {
         let mut cfg = config(integrator);
         cfg.task.observation = Observation::Relative;
         cfg.task.obs_error_scale = 7.5;
-        cfg.task.action = ActionMode::Residual;
+        cfg.task.action = action;
+        cfg.control.omega_n = 12.0;
+        cfg.control.zeta = 0.8;
         cfg.task.residual_scale = 0.5;
         cfg.task.reward = reward;
         cfg.robot.tension_mapping = TensionMapping::Half;
@@ -343,10 +350,10 @@ fn other_task_modes() {
                     let d = if k == 4 || k == 5 { (x - y).abs() / (1.0 + y.abs()) } else { (x - y).abs() };
                     worst[k] = worst[k].max(d);
                 }
-                // r1 = -eps, r2 = -eps^2 with eps < 2.5 m: |dr| <= 5 |d eps|.
+                // r1 = -eps, r2 = -eps^2 with eps < 2.5 m, r3 = 1 / (1 + 10 eps): |dr| <= 10 |d eps|.
                 let de = (og.error[i] - oc.error[i]).abs();
                 let dr = (og.reward[i] - oc.reward[i]).abs();
-                assert!(dr <= 5.0 * de + 1e-5, "{reward:?} step {step} env {i}: reward {} vs {}", og.reward[i], oc.reward[i]);
+                assert!(dr <= 10.0 * de + 1e-5, "{reward:?} step {step} env {i}: reward {} vs {}", og.reward[i], oc.reward[i]);
             }
         }
         let w: Vec<String> = worst.iter().map(|x| format!("{x:.2e}")).collect();

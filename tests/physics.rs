@@ -3,7 +3,7 @@
 //! rewards, truncation and snapshots.
 use cspr::config::{ActionMode, Box2, Config, Integrator, Reward, Workspace};
 use cspr::env::dynamics::{self, EnvState, Params, V2};
-use cspr::env::{rng, BatchedEnv, CpuEnv, EnvSnapshot, Input, StepOutput, OBS_DIM};
+use cspr::env::{action, rng, BatchedEnv, CpuEnv, EnvSnapshot, Input, StepOutput, OBS_DIM};
 use cspr::env::{FLAG_INVALID_ACTION, FLAG_TERMINATED, FLAG_TRUNCATED};
 use nalgebra::{Matrix2, SymmetricEigen};
 use rand::{Rng, SeedableRng};
@@ -453,7 +453,7 @@ fn rewards_follow_the_formulas() {
             let out = env.step(Input::Actions(&act)).unwrap().clone();
             for (i, s0) in before.iter().enumerate() {
                 let mut s = *s0;
-                let r = dynamics::step(&mut s, [act[2 * i] as f64, act[2 * i + 1] as f64], &prm);
+                let r = action::step(&mut s, [act[2 * i] as f64, act[2 * i + 1] as f64], &prm);
                 assert_eq!(r.error, (s.target - s.p).norm());
                 assert_eq!(r.reward, dynamics::reward(r.error, &prm));
                 assert_eq!((out.reward[i], out.error[i]), (r.reward as f32, r.error as f32));
@@ -480,7 +480,7 @@ fn truncation_reports_the_final_observation_and_starts_the_next_episode() {
         let act: Vec<f32> = (0..2 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let out = env.step(Input::Actions(&act)).unwrap().clone();
         for i in 0..n {
-            let r = dynamics::step(&mut shadow[i], [act[2 * i] as f64, act[2 * i + 1] as f64], &prm);
+            let r = action::step(&mut shadow[i], [act[2 * i] as f64, act[2 * i + 1] as f64], &prm);
             let ends = k % 50 == 0;
             assert_eq!(r.truncated, ends);
             assert_eq!(out.flags[i], if ends { FLAG_TRUNCATED } else { 0 }, "step {k} env {i}");
@@ -624,7 +624,7 @@ fn free_workspace_stays_finite_through_the_anchors_and_ends_on_a_finite_state() 
         for _ in 0..2000 {
             let act = [r.random_range(lo..hi), r.random_range(lo..hi)];
             let before = s;
-            let out = dynamics::step(&mut s, act, &prm);
+            let out = action::step(&mut s, act, &prm);
             let vals = [s.p.x, s.p.y, s.v.x, s.v.y, s.a.x, s.a.y, out.reward, out.error];
             assert!(vals.iter().all(|x| x.is_finite()), "non-finite after a step from {before:?}: {vals:?}");
             if out.terminated {

@@ -6,7 +6,7 @@
 //!   final observations when episodes end);
 //! * `kernel_env_steps_per_s`: the physics alone. gpu: `GpuEnv::step_kernel_only`, actions
 //!   generated on the device, `kernel_steps_per_dispatch` steps per invocation with the state in
-//!   registers, nothing read back until the end. cpu: the f64 step loop (`dynamics::step` with
+//!   registers, nothing read back until the end. cpu: the f64 step loop (`action::step` with
 //!   auto-reset) over the states, without building any output.
 //!
 //! One JSON object per line with `--json`, else an aligned table.
@@ -19,7 +19,7 @@
 //! the per-thread clocks advance at scheduler ticks). `loadavg` is the 1-minute load average when
 //! the row was measured.
 use crate::config::{Backend, Config, Integrator};
-use crate::env::dynamics::{self, EnvState, Params};
+use crate::env::dynamics::{EnvState, Params};
 use crate::env::gpu::{GpuEnv, GpuEnvOptions, GpuEnvState};
 use crate::env::{rng, BatchedEnv, CpuEnv, Input, ACT_DIM};
 use crate::gpu::GpuContext;
@@ -176,7 +176,7 @@ fn time_full(env: &mut dyn BatchedEnv, steps: u32) -> Result<(f64, Option<f64>)>
 pub fn cpu_step_loop(states: &mut [EnvState], actions: &[f32], seed: u64, prm: &Params) -> f64 {
     let mut total = 0.0;
     for (i, s) in states.iter_mut().enumerate() {
-        let r = dynamics::step(s, [actions[2 * i] as f64, actions[2 * i + 1] as f64], prm);
+        let r = crate::env::action::step(s, [actions[2 * i] as f64, actions[2 * i + 1] as f64], prm);
         total += r.reward;
         if r.terminated || r.truncated {
             *s = rng::reset_state(seed, i as u32, s.episode + 1, prm);

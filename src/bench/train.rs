@@ -43,6 +43,8 @@ pub struct StudySpec {
     pub max_wall_s: f64,
     /// Run directories go under this one (one per cell and seed).
     pub out: PathBuf,
+    /// End each run at the first evaluation meeting the threshold (else: the whole budget).
+    pub stop_at_threshold: bool,
 }
 
 /// One cell and seed.
@@ -106,12 +108,12 @@ pub fn run_study(base: &Config, group: &str, spec: &StudySpec, out: &mut dyn Wri
         let sets: Vec<String> = cell.iter().map(|(k, v)| format!("{k}={v}")).collect();
         let mut cfg = base.with_overrides(&sets, "--grid")?;
         cfg.train.max_wall_s = spec.max_wall_s;
-        cfg.train.stop_final_error = spec.final_error;
+        cfg.train.stop_final_error = if spec.stop_at_threshold { spec.final_error } else { 0.0 };
         cfg.train.stop_success = spec.success;
         for &seed in &spec.seeds {
             cfg.train.seed = seed;
             let dir = spec.out.join(cell_name(&cell, seed));
-            let row = run_cell(&cfg, group, &dir, &cell, seed);
+            let row = run_cell(&cfg, group, &dir, &cell, seed, (spec.final_error, spec.success));
             match row {
                 Ok(r) => {
                     let line = serde_json::to_string(&r)?;
@@ -129,14 +131,14 @@ pub fn run_study(base: &Config, group: &str, spec: &StudySpec, out: &mut dyn Wri
     Ok(rows)
 }
 
-fn run_cell(cfg: &Config, group: &str, dir: &Path, cell: &[(String, String)], seed: u64) -> Result<StudyRow> {
+fn run_cell(cfg: &Config, group: &str, dir: &Path, cell: &[(String, String)], seed: u64, (thr, ok): (f64, f64)) -> Result<StudyRow> {
     let mut t = Trainer::create(cfg, dir, group)?;
     let s = t.run(&mut NoProgress)?;
     // The first logged evaluation that met the threshold (the trainer logs a row after each).
     let rows = read_metrics(&dir.join("metrics.csv"))?;
     let hit = rows.iter().find(|r| {
         matches!((r.eval_holdable_final_error, r.eval_holdable_success),
-            (Some(f), Some(ok)) if f <= cfg.train.stop_final_error && ok >= cfg.train.stop_success)
+            (Some(f), Some(s)) if f <= thr && s >= ok)
     });
     Ok(StudyRow {
         cell: cell.to_vec(),

@@ -63,6 +63,10 @@ pub(super) enum BenchCmd {
         /// Where the runs go; study.jsonl, study.md and study.png are written there.
         #[arg(long, default_value = "runs/scaling")]
         out: std::path::PathBuf,
+        /// Train every run for its whole budget (the time to the threshold is still measured,
+        /// at the resolution of train.log_interval): compares the quality at a fixed budget.
+        #[arg(long)]
+        full: bool,
     },
 }
 
@@ -106,7 +110,7 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, precisions, updates };
             crate::bench::sac::bench_sac(&spec, &dev, json, &mut lock)
         }
-        BenchCmd::Train { cfg, grid, seeds, final_error, success, max_wall, out } => {
+        BenchCmd::Train { cfg, grid, seeds, final_error, success, max_wall, out, full } => {
             use crate::bench::train::{self, Axis, StudySpec};
             let (base, name) = cfg.load()?;
             let axes = grid.iter().map(|g| Axis::parse(g)).collect::<Result<Vec<_>, _>>()?;
@@ -116,7 +120,7 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             if out.join("study.jsonl").exists() {
                 return Err(ConfigError::new("--out", format!("{} already holds a study", out.display())).into());
             }
-            let spec = StudySpec { axes, seeds, final_error, success, max_wall_s: max_wall, out: out.clone() };
+            let spec = StudySpec { axes, seeds, final_error, success, max_wall_s: max_wall, out: out.clone(), stop_at_threshold: !full };
             let rows = train::run_study(&base, &name, &spec, &mut lock)?;
             let md = train::table(&rows);
             crate::io::write_atomic(&out.join("study.md"), md.as_bytes())?;

@@ -3,6 +3,7 @@ mod bench;
 mod eval;
 mod info;
 mod plot;
+mod report;
 mod rollout;
 mod train;
 mod tune_pd;
@@ -32,6 +33,8 @@ enum Cmd {
     Rollout(rollout::Args),
     /// Plot runs: training reward (mean and spread over seeds) and evaluation error per step.
     Plot(plot::Args),
+    /// Figures and a summary of many runs (seed sweeps, the paper's experiments).
+    Report(report::Args),
     /// Search the PD controller's gains on the selection set; report the best on the evaluation set.
     TunePd(tune_pd::Args),
     /// Benchmarks.
@@ -50,6 +53,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Rollout(a) => rollout::run(a),
         Cmd::Plot(a) => plot::run(a),
         Cmd::TunePd(a) => tune_pd::run(a),
+        Cmd::Report(a) => report::run(a),
         Cmd::Bench { what } => bench::run(what),
     }
 }

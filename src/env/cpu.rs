@@ -103,7 +103,7 @@ impl BatchedEnv for CpuEnv {
             let r = if is_tension {
                 dynamics::step_tensions(s, raw, &prm)
             } else {
-                dynamics::step(s, raw, &prm)
+                super::action::step(s, raw, &prm)
             };
             let mut flags = 0;
             if r.terminated {

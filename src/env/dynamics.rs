@@ -2,7 +2,8 @@
 //!
 //! Frame: x vertical pointing down, y horizontal (NOTES.md). Each function is one equation; the
 //! WGSL kernel (`shaders/physics.wgsl`) implements the same functions, name for name.
-use crate::config::{ActionMode, Box2, Config, Integrator, Observation, Reward, Workspace};
+use crate::config::{Box2, Config, Integrator, Observation, Reward, Workspace};
+use crate::config::ActionMode;
 use nalgebra::Vector2;
 
 pub type V2 = Vector2<f64>;
@@ -36,6 +37,10 @@ pub struct Params {
     pub action: ActionMode,
     pub residual_scale: f64,
     pub obs_error_scale: f64,
+    /// Gains of the PD controller (`control`): Kp = omega_n^2, Kd = 2 zeta omega_n; the
+    /// `pd_residual` action adds to its tensions.
+    pub pd_kp: f64,
+    pub pd_kd: f64,
 }
 
 impl Params {
@@ -67,6 +72,8 @@ impl Params {
             action: t.action,
             residual_scale: t.residual_scale,
             obs_error_scale: t.obs_error_scale,
+            pd_kp: cfg.control.omega_n * cfg.control.omega_n,
+            pd_kd: 2.0 * cfg.control.zeta * cfg.control.omega_n,
         }
     }
 }
@@ -131,18 +138,6 @@ pub fn compensating_tensions(p: V2, prm: &Params) -> [f64; 2] {
     match static_tensions(p, prm) {
         Some(t) => t.map(|ti| ti.clamp(0.0, prm.t_hi)),
         None => [prm.t_hi, prm.t_hi],
-    }
-}
-
-/// Tensions (N) for a sanitized normalized action at position p, per `task.action`.
-pub fn tensions(action: [f64; 2], p: V2, prm: &Params) -> [f64; 2] {
-    match prm.action {
-        ActionMode::Absolute => action.map(|a| tension_from_action(a, prm)),
-        ActionMode::Residual => {
-            let base = compensating_tensions(p, prm);
-            let s = prm.residual_scale * prm.t_scale;
-            [(base[0] + s * action[0]).clamp(0.0, prm.t_hi), (base[1] + s * action[1]).clamp(0.0, prm.t_hi)]
-        }
     }
 }
 
@@ -272,16 +267,6 @@ pub struct StepResult {
     pub terminated: bool,
     pub truncated: bool,
     pub invalid_action: bool,
-}
-
-/// action -> tension -> integrate -> walls -> reward -> termination/truncation. No reset here.
-pub fn step(s: &mut EnvState, action: [f64; 2], prm: &Params) -> StepResult {
-    let (a0, bad0) = sanitize_action(action[0]);
-    let (a1, bad1) = sanitize_action(action[1]);
-    let t = tensions([a0, a1], s.p, prm);
-    let mut r = advance(s, t, prm);
-    r.invalid_action = bad0 || bad1;
-    r
 }
 
 /// Clamp raw tensions (N) to [0, t_hi]; a NaN becomes 0 and is reported.

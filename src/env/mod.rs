@@ -1,10 +1,11 @@
 //! The physics and the batched environments the trainer drives.
 //!
 //! Physics (uses only `config`): [`dynamics`] (the f64 reference, one function per equation),
-//! [`rng`] (the counter-based reset RNG), [`control`] (the PD controller), each mirrored by a
-//! WGSL file in `shaders/`. Batched envs (use the physics): the [`BatchedEnv`] API with two
+//! [`rng`] (the counter-based reset RNG), [`control`] (the PD controller), [`action`] (how an
+//! action becomes tensions, and the step it drives), each mirrored in WGSL in `shaders/`. Batched envs (use the physics): the [`BatchedEnv`] API with two
 //! backends, [`cpu`] (the reference stepping N environments) and [`gpu`] (the WGSL kernels
 //! through wgpu, on the context of `crate::gpu`).
+pub mod action;
 pub mod control;
 pub mod cpu;
 pub mod dynamics;

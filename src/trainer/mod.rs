@@ -424,7 +424,10 @@ impl Trainer {
                     && r.holdable.final_error <= tc.stop_final_error
                     && r.holdable.success_rate >= tc.stop_success
                 {
+                    // Logged now, so metrics.csv shows the evaluation that ended the run.
                     self.st.stopped_early = true;
+                    let row = self.log_row()?;
+                    progress.update(self.st.env_steps, &progress_message(&row));
                 }
             }
             if self.st.env_steps >= self.st.next_log {

@@ -1,0 +1,41 @@
+//! How a normalized action in [-1, 1] becomes cable tensions (`task.action`), and the step it
+//! drives: the task's action maps on top of the physics (`dynamics`) and the PD law (`control`),
+//! mirrored by `tensions_at` / `env_step` in `shaders/physics.wgsl`.
+use super::control::{box_lsq_tensions, desired_acceleration, required_force, PdGains};
+use super::dynamics::{
+    advance, cable_units, compensating_tensions, sanitize_action, tension_from_action, EnvState, Params, StepResult, V2,
+};
+use crate::config::ActionMode;
+
+/// The PD controller's tensions at `s` toward its target at rest (the step reference, gains
+/// `prm.pd_kp`, `prm.pd_kd` from `control`): the base the `pd_residual` action adds to.
+pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
+    let gains = PdGains { kp: prm.pd_kp, kd: prm.pd_kd };
+    let a_d = desired_acceleration(s.p, s.v, s.target, V2::zeros(), V2::zeros(), &gains);
+    box_lsq_tensions(cable_units(s.p, prm), required_force(a_d, prm), prm.t_hi)
+}
+
+/// Tensions (N) for a sanitized normalized action at state `s`, per `task.action`:
+/// `absolute` (eq. 10), `residual` (around the gravity-compensating tensions at `p`),
+/// `pd_residual` (around the PD controller's tensions), each clipped to [0, t_hi].
+pub fn tensions(action: [f64; 2], s: &EnvState, prm: &Params) -> [f64; 2] {
+    let around = |base: [f64; 2]| {
+        let k = prm.residual_scale * prm.t_scale;
+        [(base[0] + k * action[0]).clamp(0.0, prm.t_hi), (base[1] + k * action[1]).clamp(0.0, prm.t_hi)]
+    };
+    match prm.action {
+        ActionMode::Absolute => action.map(|a| tension_from_action(a, prm)),
+        ActionMode::Residual => around(compensating_tensions(s.p, prm)),
+        ActionMode::PdResidual => around(pd_residual_base(s, prm)),
+    }
+}
+
+/// action -> tension -> integrate -> walls -> reward -> termination/truncation. No reset here.
+pub fn step(s: &mut EnvState, action: [f64; 2], prm: &Params) -> StepResult {
+    let (a0, bad0) = sanitize_action(action[0]);
+    let (a1, bad1) = sanitize_action(action[1]);
+    let t = tensions([a0, a1], s, prm);
+    let mut r = advance(s, t, prm);
+    r.invalid_action = bad0 || bad1;
+    r
+}

@@ -1,0 +1,329 @@
+//! `cspr report`: figures and a summary of many runs (a seed sweep, the paper's experiments, an
+//! array job's results copied together). Run directories are found under the given paths (any
+//! directory holding `metrics.csv`), grouped by the group in their `run.json` (the config's name);
+//! one that cannot be read is named on stderr and left out, and the rest are still drawn.
+//!
+//! What is drawn comes from a spec (`configs/report/paper.toml` for the paper's Fig. 4, 5 and 6):
+//! each figure names its kind (`reward`: training reward against env steps, mean and spread over
+//! the seeds of each group, smoothed over `smooth` log rows; `error`: the evaluation error against
+//! time within the episode, mean over the evaluation set and spread over seeds) and its groups.
+//! Without a spec: one reward and one error figure of every group. Each figure is written as PNG
+//! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers.
+use crate::metrics::read_metrics;
+use crate::plot::{figure, Band, Panel};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// What to draw (`--spec FILE`).
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ReportSpec {
+    #[serde(default)]
+    pub figure: Vec<FigureSpec>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FigureSpec {
+    /// File name (without extension).
+    pub name: String,
+    pub kind: FigureKind,
+    pub title: String,
+    /// Groups drawn, in order (a missing one is reported and skipped).
+    pub groups: Vec<String>,
+    /// Moving average over this many log rows (reward figures; 1: none).
+    #[serde(default = "one")]
+    pub smooth: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FigureKind {
+    Reward,
+    Error,
+}
+
+impl ReportSpec {
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        toml::from_str(&text).map_err(|e| crate::config::ConfigError::new(path.display().to_string(), e.to_string()).into())
+    }
+}
+
+/// One run as the report reads it.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunResult {
+    pub dir: PathBuf,
+    pub group: String,
+    pub seed: Option<u64>,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+    /// The final evaluation (eval.json): all pairs and the holdable targets (m, fraction).
+    pub final_error: f64,
+    pub final_error_median: f64,
+    pub mean_error: f64,
+    pub success: f64,
+    pub holdable_final_error: f64,
+    pub holdable_success: f64,
+    /// Training reward per log row: (env steps, mean reward per step).
+    #[serde(skip)]
+    pub reward: Vec<(f64, f64)>,
+    /// The final evaluation's mean error at every step: (time s, m).
+    #[serde(skip)]
+    pub error: Vec<(f64, f64)>,
+}
+
+/// Every run directory under `roots` (a root may itself be one), sorted.
+pub fn find_runs(roots: &[PathBuf]) -> Vec<PathBuf> {
+    fn walk(p: &Path, out: &mut Vec<PathBuf>) {
+        if p.join("metrics.csv").is_file() {
+            out.push(p.to_path_buf());
+            return;
+        }
+        if let Ok(rd) = std::fs::read_dir(p) {
+            let mut subs: Vec<PathBuf> = rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+            subs.sort();
+            for s in subs {
+                walk(&s, out);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for r in roots {
+        walk(r, &mut out);
+    }
+    out.sort();
+    out.dedup();
+    out
+}
+
+/// Reads one finished run (metrics.csv, eval.json, eval_steps.csv, run.json).
+pub fn read_run(dir: &Path) -> Result<RunResult> {
+    let curves = crate::plot::load_run(dir)?;
+    let eval_path = dir.join("eval.json");
+    let text = std::fs::read_to_string(&eval_path).with_context(|| format!("{}: no final evaluation", eval_path.display()))?;
+    let e: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("malformed {}", eval_path.display()))?;
+    let num = |v: &serde_json::Value, what: &str| -> Result<f64> {
+        v.as_f64().with_context(|| format!("{}: `{what}` missing", eval_path.display()))
+    };
+    let seed = std::fs::read_to_string(dir.join("run.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("seed").and_then(|s| s.as_u64()));
+    let rows = read_metrics(&dir.join("metrics.csv"))?;
+    let last = rows.last().with_context(|| format!("{}: metrics.csv has no rows", dir.display()))?;
+    Ok(RunResult {
+        dir: dir.to_path_buf(),
+        group: curves.group.clone(),
+        seed,
+        env_steps: e["env_steps"].as_u64().unwrap_or(last.env_steps),
+        updates: e["updates"].as_u64().unwrap_or(last.updates),
+        wall_s: e["wall_s"].as_f64().unwrap_or(last.wall_s),
+        final_error: num(&e["all"]["final_error"], "all.final_error")?,
+        final_error_median: num(&e["all"]["final_error_median"], "all.final_error_median")?,
+        mean_error: num(&e["all"]["mean_error"], "all.mean_error")?,
+        success: num(&e["all"]["success_rate"], "all.success_rate")?,
+        holdable_final_error: num(&e["holdable"]["final_error"], "holdable.final_error")?,
+        holdable_success: num(&e["holdable"]["success_rate"], "holdable.success_rate")?,
+        reward: curves.reward,
+        error: curves.eval_error,
+    })
+}
+
+/// Mean and (population) standard deviation.
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    (m, (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64).sqrt())
+}
+
+/// Moving average over `w` points (trailing, shorter at the start).
+pub fn smooth(c: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    let w = w.max(1);
+    (0..c.len())
+        .map(|i| {
+            let lo = (i + 1).saturating_sub(w);
+            let s = &c[lo..=i];
+            (c[i].0, s.iter().map(|p| p.1).sum::<f64>() / s.len() as f64)
+        })
+        .collect()
+}
+
+/// Point-by-point mean and spread of curves over their common length.
+fn band(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let (m, s) = mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>());
+            (curves[0][i].0, m, s)
+        })
+        .collect()
+}
+
+/// A group's summary line.
+#[derive(Debug, Clone, Serialize)]
+pub struct GroupSummary {
+    pub group: String,
+    pub runs: usize,
+    pub seeds: Vec<Option<u64>>,
+    pub final_error_mean: f64,
+    pub final_error_std: f64,
+    pub mean_error_mean: f64,
+    pub mean_error_std: f64,
+    pub success_mean: f64,
+    pub holdable_final_error_mean: f64,
+    pub holdable_final_error_std: f64,
+    pub wall_s_mean: f64,
+    pub wall_s_std: f64,
+}
+
+fn summarize(group: &str, runs: &[&RunResult]) -> GroupSummary {
+    let col = |f: &dyn Fn(&RunResult) -> f64| runs.iter().map(|r| f(r)).collect::<Vec<_>>();
+    let (fe, fs) = mean_std(&col(&|r| r.final_error));
+    let (me, ms) = mean_std(&col(&|r| r.mean_error));
+    let (he, hs) = mean_std(&col(&|r| r.holdable_final_error));
+    let (we, ws) = mean_std(&col(&|r| r.wall_s));
+    GroupSummary {
+        group: group.to_string(),
+        runs: runs.len(),
+        seeds: runs.iter().map(|r| r.seed).collect(),
+        final_error_mean: fe,
+        final_error_std: fs,
+        mean_error_mean: me,
+        mean_error_std: ms,
+        success_mean: mean_std(&col(&|r| r.success)).0,
+        holdable_final_error_mean: he,
+        holdable_final_error_std: hs,
+        wall_s_mean: we,
+        wall_s_std: ws,
+    }
+}
+
+/// Reads the runs under `roots`, draws `spec`'s figures (or the default two) into `out`, and
+/// writes summary.md / summary.json. Returns the paths written.
+pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Result<Vec<PathBuf>> {
+    let dirs = find_runs(roots);
+    if dirs.is_empty() {
+        bail!("no run directories (with metrics.csv) under {:?}", roots);
+    }
+    let mut runs = Vec::new();
+    for d in &dirs {
+        match read_run(d) {
+            Ok(r) => runs.push(r),
+            Err(e) => eprintln!("report: skipping {}: {e:#}", d.display()),
+        }
+    }
+    if runs.is_empty() {
+        bail!("none of the {} run directories could be read", dirs.len());
+    }
+    let mut groups: BTreeMap<String, Vec<&RunResult>> = BTreeMap::new();
+    for r in &runs {
+        groups.entry(r.group.clone()).or_default().push(r);
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let default_spec = ReportSpec {
+        figure: vec![
+            FigureSpec { name: "reward".into(), kind: FigureKind::Reward, title: "Training reward".into(), groups: groups.keys().cloned().collect(), smooth: 1 },
+            FigureSpec { name: "error".into(), kind: FigureKind::Error, title: "Evaluation error during the episode".into(), groups: groups.keys().cloned().collect(), smooth: 1 },
+        ],
+    };
+    let spec = spec.unwrap_or(&default_spec);
+    let mut written = Vec::new();
+    for f in &spec.figure {
+        let mut bands: Vec<Band> = Vec::new();
+        for g in &f.groups {
+            let Some(rs) = groups.get(g) else {
+                eprintln!("report: figure {}: no runs of group {g}", f.name);
+                continue;
+            };
+            let curves: Vec<Vec<(f64, f64)>> = match f.kind {
+                FigureKind::Reward => rs.iter().map(|r| smooth(&r.reward, f.smooth)).collect(),
+                FigureKind::Error => rs.iter().filter(|r| !r.error.is_empty()).map(|r| r.error.clone()).collect(),
+            };
+            if !curves.is_empty() {
+                bands.push((g.clone(), curves.len(), band(&curves)));
+            }
+        }
+        let panel = match f.kind {
+            FigureKind::Reward => Panel {
+                title: f.title.clone(),
+                xlabel: "environment steps".into(),
+                ylabel: if f.smooth > 1 { format!("mean reward per step ({}-row moving average)", f.smooth) } else { "mean reward per step".into() },
+                bands,
+                log_y: false,
+                y_scale: 1.0,
+            },
+            FigureKind::Error => Panel {
+                title: f.title.clone(),
+                xlabel: "time in episode (s)".into(),
+                ylabel: "mean distance to target (mm)".into(),
+                bands,
+                log_y: true,
+                y_scale: 1e3,
+            },
+        };
+        for ext in ["png", "svg"] {
+            let p = out.join(format!("{}.{ext}", f.name));
+            figure(&p, std::slice::from_ref(&panel)).with_context(|| format!("drawing {}", p.display()))?;
+            written.push(p);
+        }
+    }
+    let summaries: Vec<GroupSummary> = groups.iter().map(|(g, rs)| summarize(g, rs)).collect();
+    let json = serde_json::json!({ "groups": summaries, "runs": runs });
+    let p = out.join("summary.json");
+    crate::io::write_atomic(&p, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    written.push(p);
+    let p = out.join("summary.md");
+    crate::io::write_atomic(&p, summary_markdown(&summaries, &runs).as_bytes())?;
+    written.push(p);
+    Ok(written)
+}
+
+fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult]) -> String {
+    let mm = |x: f64| x * 1e3;
+    let mut s = String::from(
+        "| group | runs | final error, mm (mean ± std over seeds) | holdable final error, mm | mean error over the episode, mm | success | wall time per run, s |\n|---|---|---|---|---|---|---|\n",
+    );
+    for g in groups {
+        s.push_str(&format!(
+            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.0}% | {:.0} ± {:.0} |\n",
+            g.group,
+            g.runs,
+            mm(g.final_error_mean),
+            mm(g.final_error_std),
+            mm(g.holdable_final_error_mean),
+            mm(g.holdable_final_error_std),
+            mm(g.mean_error_mean),
+            mm(g.mean_error_std),
+            100.0 * g.success_mean,
+            g.wall_s_mean,
+            g.wall_s_std
+        ));
+    }
+    s.push_str("\n| run | group | seed | env steps | updates | wall s | final error, mm (median) | mean error, mm | success |\n|---|---|---|---|---|---|---|---|---|\n");
+    for r in runs {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.0} | {:.1} ({:.1}) | {:.1} | {:.0}% |\n",
+            r.dir.display(),
+            r.group,
+            r.seed.map(|x| x.to_string()).unwrap_or_else(|| "-".into()),
+            r.env_steps,
+            r.updates,
+            r.wall_s,
+            mm(r.final_error),
+            mm(r.final_error_median),
+            mm(r.mean_error),
+            100.0 * r.success
+        ));
+    }
+    s
+}

@@ -107,3 +107,40 @@ fn tension_recording_on_request() {
     g.set_record_tension(false);
     assert!(g.step(Input::Actions(&a[2])).expect("step").tension.is_empty(), "off again");
 }
+
+/// An error belongs to the env and the operation that caused it: a failed operation of one env,
+/// or an error raised on the shared device outside every env operation, fails no later operation
+/// of that env or of another env on the same device.
+#[test]
+fn an_error_belongs_to_the_operation_that_caused_it() {
+    let Some(ctx) = gpu_common::gpu_or_skip("gpu errors") else { return };
+    let cfg = Config::default();
+    let n = 16;
+    let mut a = cspr::bench::env::bench_gpu_env(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("env a");
+    let mut b = GpuEnv::with_context(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("env b");
+    let act = vec![0.2f32; 2 * n];
+    a.step(Input::Actions(&act)).expect("a steps");
+    b.step(Input::Actions(&act)).expect("b steps");
+    // A failing operation of env a: an entry point its program does not have.
+    let e = a.dispatch_extra("no_such_kernel", 0, 1).expect_err("an unknown kernel is an error");
+    assert!(format!("{e:#}").contains("no_such_kernel"), "{e:#}");
+    for _ in 0..3 {
+        a.step(Input::Actions(&act)).expect("a goes on after its own failed operation");
+        b.step(Input::Actions(&act)).expect("b is not failed by a's error");
+    }
+    // An error on the shared device outside every env operation (a mapped buffer of 3 bytes).
+    let _bad = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("invalid on purpose"),
+        size: 3,
+        usage: wgpu::BufferUsages::MAP_WRITE,
+        mapped_at_creation: true,
+    });
+    for _ in 0..3 {
+        a.step(Input::Actions(&act)).expect("a is not failed by an error outside its operations");
+        b.step(Input::Actions(&act)).expect("b is not failed by an error outside its operations");
+        b.snapshot().expect("snapshots too");
+    }
+    // The device recorded that error; it is reported (once) to whoever asks for it.
+    assert!(ctx.check_errors().is_err(), "the uncaptured error is kept for check_errors");
+    assert!(ctx.check_errors().is_ok(), "and reported once");
+}

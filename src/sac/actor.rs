@@ -60,8 +60,13 @@ impl Actor {
     }
 
     /// `tanh(mean)`, `[B, act_dim]`, in `[-1, 1]`.
+    ///
+    /// Always in f32, whatever `sac.matmul` the training used: the deterministic policy is what
+    /// is evaluated and exported, so every evaluation of it (during training, of the exported
+    /// file, elsewhere) computes the same actions.
     pub fn deterministic(&self, obs: &Tensor) -> anyhow::Result<Tensor> {
-        let head = self.head(obs)?;
+        let f32_net = self.mlp.clone().with_precision(crate::config::MatmulPrecision::F32);
+        let head = f32_net.forward(obs)?.squeeze(0)?;
         Ok(head.narrow(1, 0, self.act_dim)?.tanh()?)
     }
 }

@@ -126,7 +126,8 @@ impl GpuEnv {
             f(&view)
         };
         buf.unmap();
-        self.ctx.check_errors()?;
+        // This env's own errors reach its caller through the error scope around the operation
+        // (`GpuContext::scoped`); the device's uncaptured errors belong to no env operation.
         Ok(result)
     }
 

@@ -123,7 +123,7 @@ impl Ceiling {
         let w = Tensor::randn(0f32, 1.0, (hidden, hidden), device)?;
         let kernels = Kernels::for_device(device, false);
         let pool = if threads > 1 && kernels == Kernels::CpuFused {
-            Some(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| anyhow::anyhow!("thread pool: {e}"))?)
+            Some(rayon::ThreadPoolBuilder::new().num_threads(threads - 1).build().map_err(|e| anyhow::anyhow!("thread pool: {e}"))?)
         } else {
             None
         };
@@ -141,14 +141,10 @@ impl Ceiling {
                 matmul(&self.x, &self.w, self.kernels, self.precision)?;
             }
             Some(pool) => {
-                use rayon::prelude::*;
-                let split = RowSplit { pool: None, parts: self.parts, block_rows: usize::MAX };
-                let ranges = split.part_ranges(self.x.dim(0)?);
-                pool.install(|| {
-                    ranges.into_par_iter().try_for_each(|r| -> Result<()> {
-                        matmul(&self.x.narrow(0, r.start, r.len())?, &self.w, self.kernels, self.precision)?;
-                        Ok(())
-                    })
+                let split = RowSplit { pool: Some(pool), parts: self.parts, block_rows: usize::MAX };
+                split.map(self.x.dim(0)?, |r| {
+                    matmul(&self.x.narrow(0, r.start, r.len())?, &self.w, self.kernels, self.precision)?;
+                    Ok(())
                 })?;
             }
         }

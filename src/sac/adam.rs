@@ -159,17 +159,17 @@ fn cpu_adam(
         let k = [b1, omb1, b2, omb2, ss, ibc, eps];
         match pool {
             Some(pool) if n > PAR_CHUNK => {
-                use rayon::prelude::*;
+                // One contiguous range per thread (the pool's threads and the caller).
+                let tasks = pool.current_num_threads() + 1;
+                let len = n.div_ceil(tasks);
                 let (dp, dm, dv) = (p2.spare_capacity_mut(), m2.spare_capacity_mut(), v2.spare_capacity_mut());
-                pool.install(|| {
-                    dp.par_chunks_mut(PAR_CHUNK)
-                        .zip(dm.par_chunks_mut(PAR_CHUNK))
-                        .zip(dv.par_chunks_mut(PAR_CHUNK))
-                        .enumerate()
-                        .for_each(|(i, ((dp, dm), dv))| {
-                            let r = i * PAR_CHUNK..i * PAR_CHUNK + dp.len();
-                            adam_into(&ps[r.clone()], &gs[r.clone()], &ms[r.clone()], &vs[r], k, dp, dm, dv);
-                        })
+                let outs: Vec<std::sync::Mutex<_>> =
+                    dp.chunks_mut(len).zip(dm.chunks_mut(len)).zip(dv.chunks_mut(len)).map(std::sync::Mutex::new).collect();
+                super::kernels::fork_join(Some(pool), outs.len(), |i| {
+                    let mut o = outs[i].lock().unwrap_or_else(|e| e.into_inner());
+                    let ((dp, dm), dv) = &mut *o;
+                    let r = i * len..i * len + dp.len();
+                    adam_into(&ps[r.clone()], &gs[r.clone()], &ms[r.clone()], &vs[r], k, dp, dm, dv);
                 });
                 // SAFETY: the chunks above cover 0..n of each spare capacity (capacity n), and
                 // `adam_into` writes every element of its chunks.

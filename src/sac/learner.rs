@@ -229,8 +229,9 @@ impl Learner {
             return Ok(());
         }
         self.pool = if threads > 1 {
+            // The caller runs one part of every split (kernels::fork_join): one thread fewer.
             let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
+                .num_threads(threads - 1)
                 .thread_name(|i| format!("cspr-learner-{i}"))
                 .build()
                 .map_err(|e| anyhow::anyhow!("cannot start {threads} learner threads: {e}"))?;

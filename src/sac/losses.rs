@@ -286,12 +286,8 @@ impl RowSplit<'_> {
         n: usize,
         f: impl Fn(std::ops::Range<usize>) -> anyhow::Result<T> + Sync,
     ) -> anyhow::Result<Vec<T>> {
-        use rayon::prelude::*;
         let parts = self.part_ranges(n);
-        match self.pool {
-            Some(pool) if parts.len() > 1 => pool.install(|| parts.into_par_iter().map(&f).collect()),
-            _ => parts.into_iter().map(f).collect(),
-        }
+        super::kernels::fork_join(self.pool, parts.len(), |i| f(parts[i].clone())).into_iter().collect()
     }
 }
 

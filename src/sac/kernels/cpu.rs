@@ -476,8 +476,13 @@ impl InplaceOp2 for Polyak<'_> {
         const CHUNK: usize = 16 * 1024;
         match self.pool {
             Some(pool) if t.len() > CHUNK => {
-                use rayon::prelude::*;
-                pool.install(|| t.par_chunks_mut(CHUNK).zip(s.par_chunks(CHUNK)).for_each(|(t, s)| polyak_slice(t, s, keep, take)));
+                let len = t.len().div_ceil(pool.current_num_threads() + 1);
+                let parts: Vec<std::sync::Mutex<&mut [f32]>> = t.chunks_mut(len).map(std::sync::Mutex::new).collect();
+                super::fork_join(Some(pool), parts.len(), |i| {
+                    let mut ti = parts[i].lock().unwrap_or_else(|e| e.into_inner());
+                    let m = ti.len();
+                    polyak_slice(&mut ti, &s[i * len..i * len + m], keep, take);
+                });
             }
             _ => polyak_slice(t, s, keep, take),
         }

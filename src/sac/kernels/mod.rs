@@ -128,6 +128,26 @@ pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels, p: MatmulPrecision) -> 
     Ok(Tensor::from_vec(out, shape, a.device())?)
 }
 
+/// Runs `f(i)` for every `i` in `0..n` and returns the results in order: `f(0)` on the calling
+/// thread while the others run on `pool`, whose threads wake up while the caller already works
+/// (a handoff of every part to the pool would wait for a sleeping thread before anything ran). The
+/// learner's pool has one thread fewer than the parts it splits into.
+pub fn fork_join<T: Send>(pool: Option<&rayon::ThreadPool>, n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let Some(pool) = pool.filter(|_| n > 1) else {
+        return (0..n).map(f).collect();
+    };
+    let mut slots: Vec<Option<T>> = (0..n).map(|_| None).collect();
+    let (first, rest) = slots.split_first_mut().expect("n > 1");
+    let f = &f;
+    pool.in_place_scope(|s| {
+        for (i, slot) in rest.iter_mut().enumerate() {
+            s.spawn(move |_| *slot = Some(f(i + 1)));
+        }
+        *first = Some(f(0));
+    });
+    slots.into_iter().map(|s| s.expect("every part ran")).collect()
+}
+
 thread_local! {
     /// Packing buffers of the AMX kernel, one set per thread (the learner's threads each have
     /// their own), reused across calls.

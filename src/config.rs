@@ -655,7 +655,7 @@ impl Config {
         if !(tr.max_wall_s >= 0.0) {
             return Err("`train.max_wall_s` must be >= 0".into());
         }
-        if !(tr.stop_final_error >= 0.0 && tr.stop_final_error.is_finite()) || !(0.0..=1.0).contains(&tr.stop_success) {
+        if !(tr.stop_final_error.is_finite() && tr.stop_final_error >= 0.0 && (0.0..=1.0).contains(&tr.stop_success)) {
             return Err("`train.stop_final_error` must be >= 0 and `train.stop_success` in [0, 1]".into());
         }
         let e = &self.eval;

@@ -5,6 +5,9 @@
 //! context); `env` (physics, then the batched backends); `sac` + `replay` (the learner);
 //! `device`, `policy`, `eval`, `rollout`, `trainer`, `tune`, `metrics`, `plot` (orchestration);
 //! `bench`; `cli` (the command line).
+// `!(x > 0.0)` and the like are meant: they are true for NaN, which every range check must refuse.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bench;
 pub mod cli;
 pub mod config;

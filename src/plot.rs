@@ -184,7 +184,7 @@ fn panel<DB: DrawingBackend>(
     title: &str,
     xlabel: &str,
     ylabel: &str,
-    bands: &[(String, usize, Vec<(f64, f64, f64)>)],
+    bands: &[Band],
     log_y: bool,
     y_scale: f64,
 ) -> Result<()>

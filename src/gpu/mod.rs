@@ -4,8 +4,8 @@
 //! 1. `WGPU_BACKEND` (e.g. `vulkan`, `gl`, `vulkan,gl`) restricts the backends searched;
 //! 2. `WGPU_ADAPTER_NAME` (case-insensitive substring of the adapter name) picks that adapter,
 //!    and it is an error when none matches;
-//! 3. otherwise the highest-performance adapter: discrete > integrated > virtual > cpu (software)
-//!    > other, Vulkan/Metal/DX12 before GL within a kind. Software adapters (lavapipe, llvmpipe,
+//! 3. otherwise the highest-performance adapter (discrete, then integrated, virtual, cpu
+//!    (software), other), Vulkan/Metal/DX12 before GL within a kind. Software adapters (lavapipe, llvmpipe,
 //!    WARP) are allowed as the fallback.
 //!
 //! The work itself (`env::gpu::GpuEnv`) takes a `&Device` and `&Queue` (through [`GpuContext`]),

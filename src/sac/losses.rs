@@ -129,6 +129,7 @@ pub fn critic_loss_split(critic: &Critic, batch: &Batch, target: &Tensor, split:
     Ok(CriticLoss { loss: loss as f32, q_mean: (q_sum / (2.0 * b)) as f32, grads: grads.context("empty batch")? })
 }
 
+#[allow(clippy::too_many_arguments)]
 /// [`critic_target`] and [`critic_loss`] in one pass over the rows (each part computes the
 /// targets of its own rows and then their loss), as the learner runs them: one parallel section
 /// instead of two. The same values as the two calls with the same `split`.

@@ -96,7 +96,7 @@ impl TrainerState {
             next_log: t.log_interval,
             next_eval: if t.eval_interval > 0 { t.eval_interval } else { u64::MAX },
             next_checkpoint: if t.checkpoint_interval > 0 { t.checkpoint_interval } else { u64::MAX },
-            rng_seed: ChaCha8Rng::seed_from_u64(t.seed.wrapping_add(0x0A11_CE5)).get_seed(),
+            rng_seed: ChaCha8Rng::seed_from_u64(t.seed.wrapping_add(0x00A1_1CE5)).get_seed(),
             rng_word_pos: "0".into(),
             last_stats: None,
             last_eval: None,

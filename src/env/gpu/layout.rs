@@ -168,9 +168,11 @@ impl GpuEnvState {
     }
 }
 
-/// (WGSL `EnvRow` member, its offset, the Rust fields it holds with their offsets and sizes),
-/// for the layout test.
-pub fn gpu_env_state_layout() -> Vec<(&'static str, usize, Vec<(&'static str, usize, usize)>)> {
+/// A WGSL member, its offset, and the Rust fields it holds (name, offset, size).
+pub type MemberLayout = (&'static str, usize, Vec<(&'static str, usize, usize)>);
+
+/// Every `EnvRow` member of the WGSL with the Rust fields it holds, for the layout test.
+pub fn gpu_env_state_layout() -> Vec<MemberLayout> {
     use std::mem::offset_of;
     vec![
         ("pv", 0, vec![("p", offset_of!(GpuEnvState, p), 8), ("v", offset_of!(GpuEnvState, v), 8)]),
@@ -311,7 +313,7 @@ pub fn max_envs_for_limits(limits: &wgpu::Limits) -> usize {
     }
     let (mut lo, mut hi) = (1u64, u32::MAX as u64);
     while lo < hi {
-        let mid = lo + (hi - lo + 1) / 2;
+        let mid = lo + (hi - lo).div_ceil(2);
         if check_limits(mid, limits, wg).is_ok() {
             lo = mid;
         } else {

@@ -48,7 +48,7 @@ struct Params {
     ref_time: f32,
     inv_ref_time: f32,
     obs_error_scale: f32,
-    _pad0: u32,
+    k_distance: f32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -311,15 +311,17 @@ fn apply_walls(p: vec2f, v: vec2f) -> PV {
     return PV(q, w);
 }
 
-// Rewards r1 (eq. 15), r2 (eq. 16), r3 (eq. 17) of the position error eps.
+// Rewards r1 (eq. 15), r2 (eq. 16), r3 (eq. 17) of the position error eps, minus k_distance eps.
 fn reward(eps: f32) -> f32 {
+    var r: f32;
     if (REWARD == 0u) {
-        return -prm.k.x * eps;
+        r = -prm.k.x * eps;
+    } else if (REWARD == 1u) {
+        r = -prm.k.y * eps * eps;
+    } else {
+        r = prm.k.z / (1.0 + prm.k.w * eps);
     }
-    if (REWARD == 1u) {
-        return -prm.k.y * eps * eps;
-    }
-    return prm.k.z / (1.0 + prm.k.w * eps);
+    return r - prm.k_distance * eps;
 }
 
 // Total energy under constant tension t (diagnostic; the same potential as the reference).

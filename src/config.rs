@@ -157,6 +157,10 @@ pub struct TaskConfig {
     pub workspace: Workspace,
     /// Wall box: x in [0.005, 1.5], y in [-0.6, 0.6].
     pub walls: Box2,
+    /// A distance penalty added to any reward: `- k_distance * eps` per step (0: the paper's
+    /// rewards as they are). It makes getting there sooner pay under r3, whose gain far from the
+    /// target is small.
+    pub k_distance: f64,
     /// The box whose leaving ends an episode of the `free` workspace: |x|, |y| <= 3 m.
     pub free_box: Box2,
     /// Subtracted from the reward of the step that leaves the box (workspace = terminate, free).
@@ -185,6 +189,7 @@ impl Default for TaskConfig {
             target_box: paper_box,
             workspace: Workspace::Walls,
             walls: Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] },
+            k_distance: 0.0,
             free_box: Box2 { x: [-3.0, 3.0], y: [-3.0, 3.0] },
             terminate_penalty: 100.0,
             observation: Observation::Paper,
@@ -581,7 +586,7 @@ impl Config {
             ("robot.anchor1", r.anchor1.to_vec()),
             ("robot.anchor2", r.anchor2.to_vec()),
             ("robot.gravity", r.gravity.to_vec()),
-            ("task.k1", vec![t.k1, t.k2, t.k3]),
+            ("task.k1", vec![t.k1, t.k2, t.k3, t.k_distance]),
             ("task.terminate_penalty", vec![t.terminate_penalty]),
             ("task.residual_scale", vec![t.residual_scale]),
             ("task.obs_error_scale", vec![t.obs_error_scale]),

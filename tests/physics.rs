@@ -430,11 +430,15 @@ fn rewards_follow_the_formulas() {
     for _ in 0..1000 {
         let k: [f64; 4] = [0; 4].map(|_| rng.random_range(0.01..20.0));
         let eps = if rng.random::<f64>() < 0.1 { 0.0 } else { rng.random_range(0.0..3.0) };
+        // With the distance penalty half the time: r - k_distance eps.
+        let kd = if rng.random::<f64>() < 0.5 { 0.0 } else { rng.random_range(0.0..5.0) };
         let formulas = [(Reward::R1, -k[0] * eps), (Reward::R2, -k[1] * eps * eps), (Reward::R3, k[2] / (1.0 + k[3] * eps))];
         for (reward, want) in formulas {
+            let want = want - kd * eps;
             let prm = prm_with(|c| {
                 c.task.reward = reward;
                 (c.task.k1, c.task.k2, c.task.k3, c.task.k4) = (k[0], k[1], k[2], k[3]);
+                c.task.k_distance = kd;
             });
             let got = dynamics::reward(eps, &prm);
             assert!((got - want).abs() <= 1e-14 * (1.0 + want.abs()), "{reward:?} eps {eps} k {k:?}: {got} vs {want}");

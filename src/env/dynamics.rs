@@ -27,6 +27,8 @@ pub struct Params {
     pub integrator: Integrator,
     pub reward: Reward,
     pub k: [f64; 4],
+    /// `task.k_distance`: the distance penalty added to every reward.
+    pub k_distance: f64,
     pub start_box: Box2,
     pub target_box: Box2,
     pub workspace: Workspace,
@@ -60,6 +62,7 @@ impl Params {
             integrator: t.integrator,
             reward: t.reward,
             k: [t.k1, t.k2, t.k3, t.k4],
+            k_distance: t.k_distance,
             start_box: t.start_box,
             target_box: t.target_box,
             workspace: t.workspace,
@@ -202,13 +205,15 @@ pub fn apply_walls(p: V2, v: V2, b: &Box2) -> (V2, V2) {
     (q, w)
 }
 
-/// Rewards r1 (eq. 15), r2 (eq. 16), r3 (eq. 17) of the position error eps.
+/// Rewards r1 (eq. 15), r2 (eq. 16), r3 (eq. 17) of the position error eps, minus the distance
+/// penalty `k_distance eps` (0 by default).
 pub fn reward(eps: f64, prm: &Params) -> f64 {
-    match prm.reward {
+    let r = match prm.reward {
         Reward::R1 => -prm.k[0] * eps,
         Reward::R2 => -prm.k[1] * eps * eps,
         Reward::R3 => prm.k[2] / (1.0 + prm.k[3] * eps),
-    }
+    };
+    r - prm.k_distance * eps
 }
 
 /// Total energy under constant tension t: the system is conservative with potential

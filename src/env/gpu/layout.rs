@@ -47,7 +47,8 @@ pub struct GpuParams {
     pub inv_ref_time: f32,
     /// The relative observation's scale of the position error.
     pub obs_error_scale: f32,
-    pub _pad0: u32,
+    /// `task.k_distance`.
+    pub k_distance: f32,
     pub _pad1: u32,
     pub _pad2: u32,
 }
@@ -61,7 +62,7 @@ pub fn gpu_params_offsets() -> Vec<(&'static str, usize)> {
         anchor1, anchor2, gravity, mass, inv_mass, t_hi, t_scale, dt, half_dt, half_dt_sq, sixth_dt,
         terminate_penalty, residual_scale, k, start_lo, start_span, target_lo, target_span, walls_lo,
         walls_hi, walls_centre, inv_g_norm, n, episode_steps, seed_lo, seed_hi, aux, kp, kd, ref_time,
-        inv_ref_time, obs_error_scale, _pad0, _pad1, _pad2,
+        inv_ref_time, obs_error_scale, k_distance, _pad1, _pad2,
     )
 }
 
@@ -112,7 +113,7 @@ impl GpuParams {
             ref_time: 1.0,
             inv_ref_time: 1.0,
             obs_error_scale: prm.obs_error_scale as f32,
-            _pad0: 0,
+            k_distance: prm.k_distance as f32,
             _pad1: 0,
             _pad2: 0,
         };

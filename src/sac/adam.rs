@@ -8,7 +8,8 @@
 //! - on the CPU one fused pass per tensor reads `p, g, m, v` and writes `p', m', v'`.
 //!
 //! Per element, with `t` the step count after this step (PyTorch's arithmetic order):
-//! `m' = b1 m + (1 - b1) g`, `v' = b2 v + (1 - b2) g^2`,
+//! `m' = b1 m + (1 - b1) g`, `v' = b2 v + (1 - b2) g^2` (on the CPU, a moment below the smallest
+//! normal f32 is stored as zero: denormals are slow there),
 //! `p' = p - (lr / (1 - b1^t)) m' / (sqrt(v') / sqrt(1 - b2^t) + eps)`.
 use anyhow::ensure;
 use candle_core::Tensor;
@@ -191,6 +192,20 @@ fn cpu_adam(
     ))
 }
 
+/// A moment that underflowed into the denormals becomes zero. Dead units' gradients are exactly
+/// zero, so their moments decay geometrically into denormals, and every f32 operation on a
+/// denormal takes a microcode assist on x86 (a hundred cycles): without this, Adam turned into a
+/// fifth of a long run's update time. Such moments are some 30 orders of magnitude below `eps`:
+/// the step does not change.
+#[inline(always)]
+fn flush(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
+}
+
 cpu::simd_kernel! {
     /// [`adam_slices`] into uninitialised chunks of the outputs (the same arithmetic); writes
     /// every element of `p2`, `m2`, `v2` (each as long as `p`).
@@ -205,12 +220,15 @@ cpu::simd_kernel! {
         v2: &mut [std::mem::MaybeUninit<f32>],
     ) {
         let [b1, omb1, b2, omb2, ss, ibc, eps] = k;
-        for i in 0..p.len() {
-            let mn = m[i] * b1 + g[i] * omb1;
-            let vn = v[i] * b2 + (g[i] * g[i]) * omb2;
-            m2[i].write(mn);
-            v2[i].write(vn);
-            p2[i].write(p[i] - (mn * ss) / (vn.sqrt() * ibc + eps));
+        // Zipped iterators (no indexing): the loop vectorizes, as adam_slices' does.
+        let outs = p2.iter_mut().zip(m2.iter_mut()).zip(v2.iter_mut());
+        let ins = p.iter().zip(g).zip(m.iter().zip(v));
+        for (((po, mo), vo), ((&pi, &gi), (&mi, &vi))) in outs.zip(ins) {
+            let mn = flush(mi * b1 + gi * omb1);
+            let vn = flush(vi * b2 + (gi * gi) * omb2);
+            mo.write(mn);
+            vo.write(vn);
+            po.write(pi - (mn * ss) / (vn.sqrt() * ibc + eps));
         }
     }
 }
@@ -229,8 +247,8 @@ cpu::simd_kernel! {
         v2: &mut Vec<f32>,
     ) {
         let [b1, omb1, b2, omb2, ss, ibc, eps] = k;
-        m2.extend(m.iter().zip(g).map(|(&mi, &gi)| mi * b1 + gi * omb1));
-        v2.extend(v.iter().zip(g).map(|(&vi, &gi)| vi * b2 + (gi * gi) * omb2));
+        m2.extend(m.iter().zip(g).map(|(&mi, &gi)| flush(mi * b1 + gi * omb1)));
+        v2.extend(v.iter().zip(g).map(|(&vi, &gi)| flush(vi * b2 + (gi * gi) * omb2)));
         p2.extend(p.iter().zip(m2.iter()).zip(v2.iter()).map(|((&pi, &mn), &vn)| pi - (mn * ss) / (vn.sqrt() * ibc + eps)));
     }
 }

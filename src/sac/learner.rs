@@ -233,6 +233,8 @@ impl Learner {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads - 1)
                 .thread_name(|i| format!("cspr-learner-{i}"))
+                // The pool's threads only run the learner's work: they flush denormals for good.
+                .start_handler(|_| std::mem::forget(crate::sac::kernels::FlushDenormals::new()))
                 .build()
                 .map_err(|e| anyhow::anyhow!("cannot start {threads} learner threads: {e}"))?;
             Some(std::sync::Arc::new(pool))
@@ -304,6 +306,7 @@ impl Learner {
     /// One gradient update (critic, actor, temperature, Polyak) on `batch`. On error nothing
     /// changed.
     pub fn update(&mut self, batch: &Batch) -> anyhow::Result<UpdateStats> {
+        let _ftz = crate::sac::kernels::FlushDenormals::new();
         batch.check(self.obs_dim, self.act_dim)?;
         ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
         let cfg = &self.cfg;

@@ -128,6 +128,65 @@ pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels, p: MatmulPrecision) -> 
     Ok(Tensor::from_vec(out, shape, a.device())?)
 }
 
+/// While alive, the calling thread flushes denormal results to zero and reads denormal inputs as
+/// zero (MXCSR FTZ and DAZ, as GPUs and the bf16 tiles do); the previous mode comes back on drop.
+/// Dead units' gradients are exactly zero, so their Adam moments, and then activations and
+/// gradients that touch them, decay into denormals, and every f32 operation on a denormal takes a
+/// microcode assist on x86 (some hundred cycles): measured here, a long run's updates became about
+/// half as fast. Values that small (below 1.2e-38) change no step.
+pub struct FlushDenormals {
+    #[cfg(target_arch = "x86_64")]
+    saved: u32,
+}
+
+impl FlushDenormals {
+    pub fn new() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let saved = mxcsr();
+            set_mxcsr(saved | FTZ | DAZ);
+            Self { saved }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Self {}
+        }
+    }
+}
+
+impl Default for FlushDenormals {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for FlushDenormals {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        set_mxcsr(self.saved);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+const FTZ: u32 = 1 << 15;
+#[cfg(target_arch = "x86_64")]
+const DAZ: u32 = 1 << 6;
+
+#[cfg(target_arch = "x86_64")]
+fn mxcsr() -> u32 {
+    let mut csr: u32 = 0;
+    // SAFETY: stmxcsr stores this thread's 32-bit MXCSR into `csr`, which is valid for writes.
+    unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags)) };
+    csr
+}
+
+#[cfg(target_arch = "x86_64")]
+fn set_mxcsr(csr: u32) {
+    // SAFETY: ldmxcsr loads MXCSR from `csr`; the values written here differ from the thread's own
+    // only in FTZ and DAZ, which change how denormals are treated and never unmask an exception.
+    unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags)) };
+}
+
 /// Runs `f(i)` for every `i` in `0..n` and returns the results in order: `f(0)` on the calling
 /// thread while the others run on `pool`, whose threads wake up while the caller already works
 /// (a handoff of every part to the pool would wait for a sleeping thread before anything ran). The

@@ -93,6 +93,23 @@ pub fn backends_from_env() -> wgpu::Backends {
     wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all())
 }
 
+/// The instance and backends to choose from: `WGPU_BACKEND` if set; else the primary backends
+/// (Vulkan, Metal, DX12) and only if they have no adapter all of them, GL included. Probing GL
+/// initialises EGL, which prints warnings (XDG_RUNTIME_DIR) and finds nothing better where
+/// Vulkan works.
+fn instance_with_adapters() -> (wgpu::Instance, wgpu::Backends) {
+    if let Some(b) = wgpu::Backends::from_env() {
+        return (make_instance(b), b);
+    }
+    let primary = wgpu::Backends::PRIMARY;
+    let instance = make_instance(primary);
+    if !pollster::block_on(instance.enumerate_adapters(primary)).is_empty() {
+        return (instance, primary);
+    }
+    let all = wgpu::Backends::all();
+    (make_instance(all), all)
+}
+
 fn make_instance(backends: wgpu::Backends) -> wgpu::Instance {
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
     desc.backends = backends;
@@ -106,7 +123,7 @@ fn choose(instance: &wgpu::Instance, backends: wgpu::Backends) -> Result<(Vec<wg
     let adapters = pollster::block_on(instance.enumerate_adapters(backends));
     let env_note = match std::env::var("WGPU_BACKEND") {
         Ok(v) => format!("WGPU_BACKEND={v}"),
-        Err(_) => "all backends (WGPU_BACKEND unset)".to_string(),
+        Err(_) => format!("{backends:?} (WGPU_BACKEND unset: the primary backends, GL only if they have no adapter)"),
     };
     if adapters.is_empty() {
         bail!(
@@ -152,8 +169,7 @@ impl GpuContext {
     /// As `from_env`; `allow_mapped = false` forces the staging-copy path even on unified memory
     /// (tests compare both paths; `CSPR_GPU_NO_MAPPED=1` does it for `from_env`).
     pub fn from_env_with(allow_mapped: bool) -> Result<Self> {
-        let backends = backends_from_env();
-        let instance = make_instance(backends);
+        let (instance, backends) = instance_with_adapters();
         let (mut adapters, i, reason) = choose(&instance, backends)?;
         let adapter = adapters.swap_remove(i);
         Self::from_adapter(instance, adapter, reason, allow_mapped)
@@ -279,8 +295,7 @@ fn limits_report(l: &wgpu::Limits, out: &mut String) {
 /// What `cspr info` prints about the GPU: every adapter found, the chosen one and why, its
 /// limits; and the chosen adapter's limits (None when there is no adapter).
 pub fn info_report() -> Result<(String, Option<wgpu::Limits>)> {
-    let backends = backends_from_env();
-    let instance = make_instance(backends);
+    let (instance, backends) = instance_with_adapters();
     let mut s = String::new();
     let _ = writeln!(s, "gpu: searched backends {backends:?}");
     let (adapters, i, reason) = match choose(&instance, backends) {

@@ -1,0 +1,91 @@
+//! `cspr report`: runs found under a folder and grouped by their run.json, figures drawn from a
+//! spec, a summary with each group's mean and spread; a run directory that cannot be read is named
+//! and left out, and the rest are still drawn.
+use std::path::Path;
+
+/// A run directory as the trainer leaves it (the files the report reads), with a reward curve
+/// of `rows` rows and a final error of `final_error` m.
+fn fake_run(dir: &Path, group: &str, seed: u64, final_error: f64, rows: usize) {
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("run.json"), serde_json::json!({ "group": group, "seed": seed }).to_string()).unwrap();
+    let mut w = csv::Writer::from_writer(vec![]);
+    for i in 0..rows {
+        let row = cspr::metrics::MetricsRow {
+            env_steps: 4000 * (i as u64 + 1),
+            updates: 4000 * i as u64,
+            wall_s: 10.0 * (i + 1) as f64,
+            reward_mean: -1.0 + i as f64 / rows as f64 + 0.01 * seed as f64,
+            ..Default::default()
+        };
+        w.serialize(&row).unwrap();
+    }
+    std::fs::write(dir.join("metrics.csv"), w.into_inner().unwrap()).unwrap();
+    let sub = serde_json::json!({ "final_error": final_error, "final_error_median": final_error, "mean_error": 2.0 * final_error, "success_rate": 0.5 });
+    let eval = serde_json::json!({ "all": sub, "holdable": sub, "env_steps": 4000 * rows, "updates": 4000 * rows, "wall_s": 100.0 });
+    std::fs::write(dir.join("eval.json"), eval.to_string()).unwrap();
+    let mut steps = String::from("step,time,mean_error\n");
+    for k in 1..=100 {
+        steps.push_str(&format!("{k},{},{}\n", k as f64 * 0.005, final_error + 0.3 / k as f64));
+    }
+    std::fs::write(dir.join("eval_steps.csv"), steps).unwrap();
+}
+
+#[test]
+fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
+    let root = tempfile::tempdir().unwrap();
+    let runs = root.path().join("runs");
+    for (s, e) in [(0, 0.10), (1, 0.20), (2, 0.30)] {
+        fake_run(&runs.join(format!("a/seed-{s}")), "paper-a", s, e, 10);
+    }
+    fake_run(&runs.join("b/seed-0"), "paper-b", 0, 0.05, 8);
+    // A run still going (no final evaluation): named, left out.
+    let broken = runs.join("b/seed-1");
+    fake_run(&broken, "paper-b", 1, 0.05, 8);
+    std::fs::remove_file(broken.join("eval.json")).unwrap();
+    let spec = root.path().join("spec.toml");
+    std::fs::write(
+        &spec,
+        "[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
+         [[figure]]\nname = \"fig-error\"\nkind = \"error\"\ntitle = \"error\"\ngroups = [\"paper-a\"]\n",
+    )
+    .unwrap();
+    let out = root.path().join("out");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .arg("report")
+        .arg(&runs)
+        .arg("--spec")
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("b/seed-1") && err.contains("skipping"), "the unreadable run is named: {err}");
+    assert!(err.contains("paper-missing"), "a group without runs is named: {err}");
+    for f in ["fig-reward.png", "fig-reward.svg", "fig-error.png", "fig-error.svg", "summary.md", "summary.json"] {
+        let m = std::fs::metadata(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(m.len() > 100, "{f} is empty");
+    }
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let groups = s["groups"].as_array().unwrap();
+    let a = groups.iter().find(|g| g["group"] == "paper-a").unwrap();
+    assert_eq!(a["runs"], 3);
+    assert!((a["final_error_mean"].as_f64().unwrap() - 0.20).abs() < 1e-12);
+    let want_std = (((0.1f64 - 0.2).powi(2) + (0.3f64 - 0.2).powi(2)) / 3.0).sqrt();
+    assert!((a["final_error_std"].as_f64().unwrap() - want_std).abs() < 1e-12);
+    let b = groups.iter().find(|g| g["group"] == "paper-b").unwrap();
+    assert_eq!(b["runs"], 1, "the unreadable run is not counted");
+    assert_eq!(s["runs"].as_array().unwrap().len(), 4);
+}
+
+#[test]
+fn smoothing_is_a_trailing_mean() {
+    let c: Vec<(f64, f64)> = (0..6).map(|i| (i as f64, i as f64)).collect();
+    let s = cspr::report::smooth(&c, 3);
+    let want = [0.0, 0.5, 1.0, 2.0, 3.0, 4.0];
+    for ((x, y), (i, w)) in s.iter().zip(want.iter().enumerate()) {
+        assert_eq!(*x, i as f64);
+        assert!((y - w).abs() < 1e-12, "{y} vs {w}");
+    }
+}

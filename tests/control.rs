@@ -385,3 +385,29 @@ fn controller_keeps_episode_starts_across_auto_resets() {
         env.step(Input::Tensions(&t)).unwrap();
     }
 }
+
+/// The gain search keeps only the points that keep the precision and picks the lowest mean error
+/// among them, per reference; faster gains than the default's get there sooner.
+#[test]
+fn pd_tuning_finds_faster_gains_and_keeps_the_precision() {
+    use cspr::eval::EvalSet;
+    use cspr::tune::{best, evaluate_pd, sweep, PdGrid};
+    let mut cfg = Config::default();
+    cfg.task.episode_steps = 600; // 3 s: long enough to settle
+    let set = EvalSet::from_config(&cfg, 24, 4242);
+    let backend = cspr::config::Backend::Cpu;
+    let baseline = evaluate_pd(&cfg, &cfg.control, &set, backend).unwrap();
+    let grid = PdGrid { omega_n: vec![2.0, 8.0, 12.0], zeta: vec![0.8, 1.0], references: vec![Reference::Step], reference_time: vec![1.0] };
+    let points = sweep(&cfg, &grid, &set, backend, 2, &baseline).unwrap();
+    assert_eq!(points.len(), 6);
+    let b = best(&points);
+    assert_eq!(b.len(), 1, "one best for the step reference");
+    let (ctrl, p) = &b[0];
+    assert!(p.kept);
+    for q in points.iter().filter(|q| q.kept) {
+        assert!(p.mean_error <= q.mean_error, "the best has the lowest mean error among the kept points");
+    }
+    // omega_n = 2 is too slow to settle in 3 s: not kept.
+    assert!(points.iter().filter(|q| q.omega_n == 2.0).all(|q| !q.kept));
+    assert!(ctrl.omega_n >= 8.0 && p.mean_error <= baseline.all.mean_error);
+}

@@ -303,3 +303,35 @@ fn a_run_directory_is_never_overwritten() {
     assert_eq!(std::fs::read_to_string(dir.join("config.toml")).unwrap(), "precious");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn seeds_side_by_side_each_get_their_own_run_and_log() {
+    let root = tmpdir("jobs");
+    let base = root.join("sweep");
+    let mut c = cspr();
+    c.arg("train").arg("--out").arg(&base).args(["--seeds", "3,4", "--jobs", "2"]);
+    for s in RESUME_SETS.iter().filter(|s| !s.starts_with("train.total_env_steps") && !s.starts_with("train.threads")) {
+        c.arg("--set").arg(s);
+    }
+    c.args(["--set", "train.total_env_steps=1200"]);
+    let out = c.stdout(Stdio::null()).stderr(Stdio::piped()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for s in [3, 4] {
+        let dir = base.join(format!("seed-{s}"));
+        assert!(dir.join("policy.safetensors").exists(), "seed {s} finished");
+        assert_eq!(read_json(&dir.join("run.json"))["seed"], s);
+        let log = std::fs::read_to_string(base.join(format!("seed-{s}.log"))).unwrap();
+        assert!(log.contains("eval ("), "seed {s}'s output is in its log: {log}");
+        // Each side-by-side run gets its share of the cores.
+        let share = (std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / 2).max(1);
+        let cfg = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        assert!(cfg.contains(&format!("threads = {share}\n")), "{cfg}");
+    }
+    // Run again into the same folder: refused before anything starts, nothing overwritten.
+    let before = std::fs::read(base.join("seed-3/policy.safetensors")).unwrap();
+    let again = cspr().arg("train").arg("--out").arg(&base).args(["--seeds", "3,4", "--jobs", "2"]).output().unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a run"));
+    assert_eq!(std::fs::read(base.join("seed-3/policy.safetensors")).unwrap(), before);
+    let _ = std::fs::remove_dir_all(&root);
+}

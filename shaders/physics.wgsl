@@ -12,6 +12,7 @@ override REWARD: u32 = 2u;       // 0 r1, 1 r2, 2 r3
 override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate, 2 free
 override OBSERVATION: u32 = 0u;  // 0 paper, 1 relative
 override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual, 2 pd_residual
+override RATE_PENALTY: bool = false;  // task.k_rate != 0: the step reads the last acceleration
 
 // The constants of one robot and task (src/env/gpu/layout.rs `GpuParams`, same layout: a test
 // checks every offset). Derived values (inv_mass, half_dt, ...) are computed once in f64.
@@ -49,7 +50,7 @@ struct Params {
     inv_ref_time: f32,
     obs_error_scale: f32,
     k_distance: f32,
-    _pad1: u32,
+    k_rate: f32,
     _pad2: u32,
 }
 
@@ -324,6 +325,35 @@ fn reward(eps: f32) -> f32 {
     return r - prm.k_distance * eps;
 }
 
+// The tensions that gave acceleration a at p: [e1 e2] t = m (a - g); zero where M is singular.
+fn previous_tensions(p: vec2f, a: vec2f) -> vec2f {
+    return previous_tensions_at(cables(p), a);
+}
+
+fn previous_tensions_at(c: Cables, a: vec2f) -> vec2f {
+    let u = Units(c.d1 * c.r1, c.d2 * c.r2);
+    let det = u.e1.x * u.e2.y - u.e2.x * u.e1.y;
+    let f = (a - prm.gravity) * prm.mass;
+    let inv_det = 1.0 / select(1.0, det, abs(det) >= 1e-12);
+    let t = vec2f((f.x * u.e2.y - u.e2.x * f.y) * inv_det, (u.e1.x * f.y - f.x * u.e1.y) * inv_det);
+    return select(vec2f(0.0), t, abs(det) >= 1e-12);
+}
+
+// k_rate (|t1 - t1'| + |t2 - t2'|): the tension-rate penalty of applying t in state s (cables c of
+// s.p); only where the pipeline constant RATE_PENALTY says k_rate is set (a branch on the uniform
+// alone would recompile the shader at every dispatch on lavapipe).
+fn rate_penalty(s: EnvState, t: vec2f) -> f32 {
+    return rate_penalty_at(s, t, cables(s.p));
+}
+
+fn rate_penalty_at(s: EnvState, t: vec2f, c: Cables) -> f32 {
+    if (!RATE_PENALTY) {
+        return 0.0;
+    }
+    let tp = previous_tensions_at(c, s.a);
+    return prm.k_rate * (abs(t.x - tp.x) + abs(t.y - tp.y));
+}
+
 // Total energy under constant tension t (diagnostic; the same potential as the reference).
 fn energy(p: vec2f, v: vec2f, t: vec2f) -> f32 {
     return 0.5 * prm.mass * dot(v, v) - prm.mass * dot(prm.gravity, p)
@@ -354,6 +384,7 @@ fn advance(s: ptr<function, EnvState>, t: vec2f) -> StepResult {
 
 // `advance` from the cables `c` of the state; leaves in `c` those of the new state.
 fn advance_at(s: ptr<function, EnvState>, t: vec2f, c: ptr<function, Cables>) -> StepResult {
+    let rate = rate_penalty_at(*s, t, *c);
     let next = integrate_at((*s).p, (*s).v, t, *c);
     var terminated = false;
     var pv = next;
@@ -377,7 +408,7 @@ fn advance_at(s: ptr<function, EnvState>, t: vec2f, c: ptr<function, Cables>) ->
     (*s).a = acceleration_at(*c, t);
     (*s).step = (*s).step + 1u;
     let error = length((*s).p_d - pv.p);
-    var r = reward(error);
+    var r = reward(error) - rate;
     if (terminated) {
         r = r - prm.terminate_penalty;
     }

@@ -76,7 +76,12 @@ fn step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups)
         return;
     }
     let tsk = states[i].tsk;
-    var s = unpack_state(states[i].pv, tsk, vec2f(0.0));
+    // The last acceleration only where the rate penalty needs it (one storage load less otherwise).
+    var a_last = vec2f(0.0);
+    if (RATE_PENALTY) {
+        a_last = states[i].out.xy;
+    }
+    var s = unpack_state(states[i].pv, tsk, a_last);
     var r: StepResult;
     if (INPUT_MODE == 0u) {
         r = env_step(&s, inputs[i]);

@@ -327,6 +327,7 @@ fn other_task_modes() {
         cfg.task.residual_scale = 0.5;
         cfg.task.reward = reward;
         cfg.task.k_distance = if action == ActionMode::PdResidual { 0.5 } else { 0.0 };
+        cfg.task.k_rate = if action == ActionMode::PdResidual { 0.05 } else { 0.0 };
         cfg.robot.tension_mapping = TensionMapping::Half;
         let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
         let mut c = CpuEnv::new(&cfg, N).expect("cpu env");
@@ -351,10 +352,11 @@ fn other_task_modes() {
                     let d = if k == 4 || k == 5 { (x - y).abs() / (1.0 + y.abs()) } else { (x - y).abs() };
                     worst[k] = worst[k].max(d);
                 }
-                // r1 = -eps, r2 = -eps^2 with eps < 2.5 m, r3 = 1 / (1 + 10 eps) - 0.5 eps: |dr| <= 10.5 |d eps|.
+                // r1 = -eps, r2 = -eps^2 with eps < 2.5 m, r3 = 1 / (1 + 10 eps) - 0.5 eps: |dr| <= 10.5 |d eps|;
+                // the rate penalty (0.05 per N) from tensions recovered in f32: within 1e-3 N.
                 let de = (og.error[i] - oc.error[i]).abs();
                 let dr = (og.reward[i] - oc.reward[i]).abs();
-                assert!(dr <= 10.5 * de + 1e-5, "{reward:?} step {step} env {i}: reward {} vs {}", og.reward[i], oc.reward[i]);
+                assert!(dr <= 10.5 * de + 1e-4, "{reward:?} step {step} env {i}: reward {} vs {}", og.reward[i], oc.reward[i]);
             }
         }
         let w: Vec<String> = worst.iter().map(|x| format!("{x:.2e}")).collect();

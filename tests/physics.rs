@@ -645,3 +645,24 @@ fn free_workspace_stays_finite_through_the_anchors_and_ends_on_a_finite_state() 
     assert!(out.terminated);
     assert_eq!((s.p, s.v), (keep.p, keep.v), "the last finite state is kept");
 }
+
+#[test]
+fn the_rate_penalty_sees_the_tensions_of_the_step_before() {
+    let prm = prm_with(|c| c.task.k_rate = 0.25);
+    let mut r = ChaCha8Rng::seed_from_u64(31);
+    let mut s = rest(V2::new(0.6, 0.1), &prm);
+    // After a reset the acceleration is g: no tension before.
+    assert_eq!(dynamics::previous_tensions(s.p, s.a, &prm), [0.0, 0.0]);
+    let mut last = [0.0, 0.0];
+    for _ in 0..200 {
+        let t = [r.random_range(0.0..20.0), r.random_range(0.0..20.0)];
+        let before = s;
+        let out = dynamics::step_tensions(&mut s, t, &prm);
+        // The state's acceleration gives back the tensions just applied.
+        let back = dynamics::previous_tensions(s.p, s.a, &prm);
+        assert!((back[0] - t[0]).abs() < 1e-9 && (back[1] - t[1]).abs() < 1e-9, "{back:?} vs {t:?}");
+        let want = dynamics::reward(out.error, &prm) - 0.25 * ((t[0] - last[0]).abs() + (t[1] - last[1]).abs());
+        assert!((out.reward - want).abs() < 1e-9, "reward {} vs {want} (from {before:?})", out.reward);
+        last = t;
+    }
+}

@@ -121,7 +121,7 @@ impl Config {
             ("robot.anchor1", r.anchor1.to_vec()),
             ("robot.anchor2", r.anchor2.to_vec()),
             ("robot.gravity", r.gravity.to_vec()),
-            ("task.k1", vec![t.k1, t.k2, t.k3, t.k_distance]),
+            ("task.k1", vec![t.k1, t.k2, t.k3, t.k_distance, t.k_rate]),
             ("task.terminate_penalty", vec![t.terminate_penalty]),
             ("task.residual_scale", vec![t.residual_scale]),
             ("task.obs_error_scale", vec![t.obs_error_scale]),

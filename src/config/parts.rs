@@ -143,6 +143,11 @@ pub struct TaskConfig {
     /// rewards as they are). It makes getting there sooner pay under r3, whose gain far from the
     /// target is small.
     pub k_distance: f64,
+    /// A tension-rate penalty added to any reward: `- k_rate (|t1 - t1'| + |t2 - t2'|)` per step,
+    /// `t'` the tensions of the step before (recovered from the state's acceleration, which they
+    /// gave: `[e1 e2] t' = m (a - g)`; zero after a reset). 0: none. Smooth tensions spare cables
+    /// and motors.
+    pub k_rate: f64,
     /// The box whose leaving ends an episode of the `free` workspace: |x|, |y| <= 3 m.
     pub free_box: Box2,
     /// Subtracted from the reward of the step that leaves the box (workspace = terminate, free).
@@ -172,6 +177,7 @@ impl Default for TaskConfig {
             workspace: Workspace::Walls,
             walls: Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] },
             k_distance: 0.0,
+            k_rate: 0.0,
             free_box: Box2 { x: [-3.0, 3.0], y: [-3.0, 3.0] },
             terminate_penalty: 100.0,
             observation: Observation::Paper,

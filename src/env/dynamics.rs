@@ -29,6 +29,8 @@ pub struct Params {
     pub k: [f64; 4],
     /// `task.k_distance`: the distance penalty added to every reward.
     pub k_distance: f64,
+    /// `task.k_rate`: the tension-rate penalty added to every reward.
+    pub k_rate: f64,
     pub start_box: Box2,
     pub target_box: Box2,
     pub workspace: Workspace,
@@ -63,6 +65,7 @@ impl Params {
             reward: t.reward,
             k: [t.k1, t.k2, t.k3, t.k4],
             k_distance: t.k_distance,
+            k_rate: t.k_rate,
             start_box: t.start_box,
             target_box: t.target_box,
             workspace: t.workspace,
@@ -216,6 +219,25 @@ pub fn reward(eps: f64, prm: &Params) -> f64 {
     r - prm.k_distance * eps
 }
 
+/// The tensions that gave acceleration `a` at `p`: the solution of `[e1 e2] t = m (a - g)`;
+/// zero where M is singular. After a reset (a = g) they are zero.
+pub fn previous_tensions(p: V2, a: V2, prm: &Params) -> [f64; 2] {
+    let [e1, e2] = cable_units(p, prm);
+    let det = e1.x * e2.y - e2.x * e1.y;
+    if det.abs() < 1e-12 {
+        return [0.0, 0.0];
+    }
+    let f = (a - prm.gravity) * prm.mass;
+    [(f.x * e2.y - e2.x * f.y) / det, (e1.x * f.y - f.x * e1.y) / det]
+}
+
+/// `task.k_rate (|t1 - t1'| + |t2 - t2'|)` for applying `t` in state `s` (`t'`: the tensions of
+/// the step before, `previous_tensions`).
+pub fn rate_penalty(s: &EnvState, t: [f64; 2], prm: &Params) -> f64 {
+    let tp = previous_tensions(s.p, s.a, prm);
+    prm.k_rate * ((t[0] - tp[0]).abs() + (t[1] - tp[1]).abs())
+}
+
 /// Total energy under constant tension t: the system is conservative with potential
 /// U = -m g.p + t1 |a1 - p| + t2 |a2 - p| (a cable pulling with constant force).
 pub fn energy(p: V2, v: V2, t: [f64; 2], prm: &Params) -> f64 {
@@ -294,6 +316,7 @@ pub fn step_tensions(s: &mut EnvState, tension: [f64; 2], prm: &Params) -> StepR
 
 /// integrate -> walls -> reward -> termination/truncation under tensions t.
 pub fn advance(s: &mut EnvState, t: [f64; 2], prm: &Params) -> StepResult {
+    let rate = rate_penalty(s, t, prm);
     let (p, v) = integrate(s.p, s.v, t, prm);
     let mut terminated = false;
     let (p, v) = match prm.workspace {
@@ -322,7 +345,7 @@ pub fn advance(s: &mut EnvState, t: [f64; 2], prm: &Params) -> StepResult {
     s.a = acceleration(p, t, prm);
     s.step += 1;
     let error = (s.target - p).norm();
-    let mut r = reward(error, prm);
+    let mut r = reward(error, prm) - rate;
     if terminated {
         r -= prm.terminate_penalty;
     }

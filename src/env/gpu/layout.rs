@@ -49,7 +49,8 @@ pub struct GpuParams {
     pub obs_error_scale: f32,
     /// `task.k_distance`.
     pub k_distance: f32,
-    pub _pad1: u32,
+    /// `task.k_rate`.
+    pub k_rate: f32,
     pub _pad2: u32,
 }
 
@@ -62,7 +63,7 @@ pub fn gpu_params_offsets() -> Vec<(&'static str, usize)> {
         anchor1, anchor2, gravity, mass, inv_mass, t_hi, t_scale, dt, half_dt, half_dt_sq, sixth_dt,
         terminate_penalty, residual_scale, k, start_lo, start_span, target_lo, target_span, walls_lo,
         walls_hi, walls_centre, inv_g_norm, n, episode_steps, seed_lo, seed_hi, aux, kp, kd, ref_time,
-        inv_ref_time, obs_error_scale, k_distance, _pad1, _pad2,
+        inv_ref_time, obs_error_scale, k_distance, k_rate, _pad2,
     )
 }
 
@@ -114,7 +115,7 @@ impl GpuParams {
             inv_ref_time: 1.0,
             obs_error_scale: prm.obs_error_scale as f32,
             k_distance: prm.k_distance as f32,
-            _pad1: 0,
+            k_rate: prm.k_rate as f32,
             _pad2: 0,
         };
         g.set_control(&ctrl);

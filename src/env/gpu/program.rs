@@ -108,5 +108,6 @@ pub fn override_constants(prm: &Params, spec: Specialisation) -> Vec<(&'static s
         ("WORKSPACE", workspace),
         ("OBSERVATION", observation),
         ("ACTION_MODE", action),
+        ("RATE_PENALTY", if prm.k_rate != 0.0 { 1.0 } else { 0.0 }),
     ]
 }

@@ -51,7 +51,7 @@ struct Params {
     obs_error_scale: f32,
     k_distance: f32,
     k_rate: f32,
-    _pad2: u32,
+    residual_fade: f32,
 }
 
 // Below this cable length the unit vector is taken as zero (the mass sits on the anchor).
@@ -217,6 +217,15 @@ fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
     return box_lsq_tensions(cable_units(p), required_force(a_d), prm.t_hi);
 }
 
+// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
+fn residual_fade_factor(s: EnvState) -> f32 {
+    if (prm.residual_fade > 0.0) {
+        let eps = length(s.p_d - s.p);
+        return eps / (eps + prm.residual_fade);
+    }
+    return 1.0;
+}
+
 // Tensions (N) for a sanitized normalized action at state s, per `task.action` (src/env/action.rs).
 fn tensions(action: vec2f, s: EnvState) -> vec2f {
     return tensions_at(action, s, cables(s.p));
@@ -232,7 +241,7 @@ fn tensions_at(action: vec2f, s: EnvState, c: Cables) -> vec2f {
     } else {
         base = pd_residual_base(s.p, s.v, s.p_d);
     }
-    let k = prm.residual_scale * prm.t_scale;
+    let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s);
     return clamp(base + k * action, vec2f(0.0), vec2f(prm.t_hi));
 }
 

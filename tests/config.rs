@@ -89,6 +89,8 @@ fn invalid_values_are_named() {
     assert!(err.contains("train.num_envs"), "{err}");
     let err = Config::from_toml("[robot]\nmass = \"heavy\"\n", "a.toml").unwrap_err().to_string();
     assert!(err.contains("mass"), "{err}");
+    let err = Config::from_toml("[task]\nresidual_fade = -0.01\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("task.residual_fade"), "{err}");
 }
 
 #[test]

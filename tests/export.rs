@@ -183,7 +183,10 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
                 [(f[0] * e[1][1] - e[1][0] * f[1]) / det, (e[0][0] * f[1] - f[0] * e[0][1]) / det].map(|t| t.clamp(0.0, t_hi))
             }
         };
-        let k = num("residual_scale") * t_hi / 2.0;
+        // The fade near the target: eps / (eps + residual_fade), 1 without one.
+        let eps = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2)).sqrt();
+        let fade = num("residual_fade");
+        let k = num("residual_scale") * t_hi / 2.0 * if fade > 0.0 { eps / (eps + fade) } else { 1.0 };
         [(base[0] + k * act[0]).clamp(0.0, t_hi), (base[1] + k * act[1]).clamp(0.0, t_hi)]
     };
     let add = |a: [f64; 2], b: [f64; 2], k: f64| [a[0] + b[0] * k, a[1] + b[1] * k];
@@ -241,6 +244,7 @@ fn the_documented_closed_loop_matches_cspr_rollout() {
     let mut pd = Config::embedded_default().unwrap();
     pd.task.action = cspr::config::ActionMode::PdResidual;
     pd.task.residual_scale = 0.2;
+    pd.task.residual_fade = 0.05;
     pd.control.omega_n = 12.0;
     pd.control.zeta = 0.8;
     for (name, cfg) in [("fast", Config::embedded_default().unwrap()), ("paper", paper), ("pd_residual", pd)] {

@@ -328,6 +328,7 @@ fn other_task_modes() {
         cfg.task.reward = reward;
         cfg.task.k_distance = if action == ActionMode::PdResidual { 0.5 } else { 0.0 };
         cfg.task.k_rate = if action == ActionMode::PdResidual { 0.05 } else { 0.0 };
+        cfg.task.residual_fade = if action == ActionMode::PdResidual { 0.02 } else { 0.0 };
         cfg.robot.tension_mapping = TensionMapping::Half;
         let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
         let mut c = CpuEnv::new(&cfg, N).expect("cpu env");

@@ -666,3 +666,57 @@ fn the_rate_penalty_sees_the_tensions_of_the_step_before() {
         last = t;
     }
 }
+
+#[test]
+fn without_a_rate_penalty_a_wild_acceleration_does_not_reach_the_reward() {
+    // k_rate = 0 means no term at all: 0 * inf would make the reward NaN.
+    let prm = Params::from_config(&Config::default());
+    let p = V2::new(0.5, 0.0);
+    let s = EnvState { a: V2::new(f64::MAX, -f64::MAX), ..rest(p, &prm) };
+    assert_eq!(dynamics::rate_penalty(&s, [3.0, 4.0], &prm), 0.0);
+    let with = prm_with(|c| c.task.k_rate = 0.1);
+    assert!(dynamics::rate_penalty(&s, [3.0, 4.0], &with) > 1e6, "the penalty is there when asked for");
+}
+
+#[test]
+fn the_residual_fades_near_the_target() {
+    let fade = 0.02;
+    let faded = prm_with(|c| {
+        c.task.action = ActionMode::PdResidual;
+        c.task.residual_scale = 0.3;
+        c.task.residual_fade = fade;
+    });
+    let plain = prm_with(|c| {
+        c.task.action = ActionMode::PdResidual;
+        c.task.residual_scale = 0.3;
+    });
+    let target = V2::new(0.6, 0.05);
+    let mut r = ChaCha8Rng::seed_from_u64(5);
+    let mut checked = 0;
+    for _ in 0..200 {
+        let eps = 10f64.powf(r.random_range(-5.0..-0.5));
+        let ang: f64 = r.random_range(0.0..std::f64::consts::TAU);
+        let p = target + V2::new(ang.cos(), ang.sin()) * eps;
+        let s = EnvState { target, v: V2::new(r.random_range(-0.1..0.1), r.random_range(-0.1..0.1)), ..rest(p, &plain) };
+        let act = [r.random_range(-0.05..0.05), r.random_range(-0.05..0.05)];
+        let base = action::tensions([0.0, 0.0], &s, &plain);
+        assert_eq!(base, action::tensions([0.0, 0.0], &s, &faded), "no action, no residual: the fade is moot");
+        let (tp, tf) = (action::tensions(act, &s, &plain), action::tensions(act, &s, &faded));
+        let inside = |t: [f64; 2]| t.iter().all(|&x| x > 0.0 && x < plain.t_hi);
+        if !(inside(tp) && inside(base)) {
+            continue;
+        }
+        let f = eps / (eps + fade);
+        assert!((action::residual_fade_factor(&s, &faded) - f).abs() < 1e-12);
+        assert_eq!(action::residual_fade_factor(&s, &plain), 1.0);
+        for i in 0..2 {
+            let (dp, df) = (tp[i] - base[i], tf[i] - base[i]);
+            assert!((df - f * dp).abs() < 1e-9, "residual {df} vs {f} x {dp} at eps {eps}");
+        }
+        checked += 1;
+    }
+    assert!(checked > 100, "unclipped cases exercised ({checked})");
+    // On the target the controller alone acts.
+    let s = EnvState { target, ..rest(target, &faded) };
+    assert_eq!(action::tensions([0.9, -0.9], &s, &faded), action::tensions([0.0, 0.0], &s, &faded));
+}

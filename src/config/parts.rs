@@ -156,6 +156,10 @@ pub struct TaskConfig {
     pub action: ActionMode,
     /// Scale of the residual action (fraction of t_hi / 2).
     pub residual_scale: f64,
+    /// Fades the residual (`residual`, `pd_residual`) near the target: its scale times
+    /// eps / (eps + residual_fade), eps = |p_d - p| in m (0: no fade). With `pd_residual` the
+    /// controller alone holds the target, so a small bias of the policy cannot cost precision.
+    pub residual_fade: f64,
     /// Factor on p_d - p in the relative observation.
     pub obs_error_scale: f64,
 }
@@ -183,6 +187,7 @@ impl Default for TaskConfig {
             observation: Observation::Paper,
             action: ActionMode::Absolute,
             residual_scale: 1.0,
+            residual_fade: 0.0,
             obs_error_scale: 1.0,
         }
     }

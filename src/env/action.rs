@@ -15,12 +15,22 @@ pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
     box_lsq_tensions(cable_units(s.p, prm), required_force(a_d, prm), prm.t_hi)
 }
 
+/// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
+pub fn residual_fade_factor(s: &EnvState, prm: &Params) -> f64 {
+    if prm.residual_fade > 0.0 {
+        let eps = (s.target - s.p).norm();
+        eps / (eps + prm.residual_fade)
+    } else {
+        1.0
+    }
+}
+
 /// Tensions (N) for a sanitized normalized action at state `s`, per `task.action`:
 /// `absolute` (eq. 10), `residual` (around the gravity-compensating tensions at `p`),
 /// `pd_residual` (around the PD controller's tensions), each clipped to [0, t_hi].
 pub fn tensions(action: [f64; 2], s: &EnvState, prm: &Params) -> [f64; 2] {
     let around = |base: [f64; 2]| {
-        let k = prm.residual_scale * prm.t_scale;
+        let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s, prm);
         [(base[0] + k * action[0]).clamp(0.0, prm.t_hi), (base[1] + k * action[1]).clamp(0.0, prm.t_hi)]
     };
     match prm.action {

@@ -40,6 +40,8 @@ pub struct Params {
     pub observation: Observation,
     pub action: ActionMode,
     pub residual_scale: f64,
+    /// `task.residual_fade` (m).
+    pub residual_fade: f64,
     pub obs_error_scale: f64,
     /// Gains of the PD controller (`control`): Kp = omega_n^2, Kd = 2 zeta omega_n; the
     /// `pd_residual` action adds to its tensions.
@@ -77,6 +79,7 @@ impl Params {
             observation: t.observation,
             action: t.action,
             residual_scale: t.residual_scale,
+            residual_fade: t.residual_fade,
             obs_error_scale: t.obs_error_scale,
             pd_kp: cfg.control.omega_n * cfg.control.omega_n,
             pd_kd: 2.0 * cfg.control.zeta * cfg.control.omega_n,
@@ -234,6 +237,10 @@ pub fn previous_tensions(p: V2, a: V2, prm: &Params) -> [f64; 2] {
 /// `task.k_rate (|t1 - t1'| + |t2 - t2'|)` for applying `t` in state `s` (`t'`: the tensions of
 /// the step before, `previous_tensions`).
 pub fn rate_penalty(s: &EnvState, t: [f64; 2], prm: &Params) -> f64 {
+    // Unset means absent, as the kernel's RATE_PENALTY constant: 0 * inf from a wild state is NaN.
+    if prm.k_rate == 0.0 {
+        return 0.0;
+    }
     let tp = previous_tensions(s.p, s.a, prm);
     prm.k_rate * ((t[0] - tp[0]).abs() + (t[1] - tp[1]).abs())
 }

@@ -51,7 +51,8 @@ pub struct GpuParams {
     pub k_distance: f32,
     /// `task.k_rate`.
     pub k_rate: f32,
-    pub _pad2: u32,
+    /// `task.residual_fade`.
+    pub residual_fade: f32,
 }
 
 /// Field names and offsets of [`GpuParams`], for the layout test.
@@ -63,7 +64,7 @@ pub fn gpu_params_offsets() -> Vec<(&'static str, usize)> {
         anchor1, anchor2, gravity, mass, inv_mass, t_hi, t_scale, dt, half_dt, half_dt_sq, sixth_dt,
         terminate_penalty, residual_scale, k, start_lo, start_span, target_lo, target_span, walls_lo,
         walls_hi, walls_centre, inv_g_norm, n, episode_steps, seed_lo, seed_hi, aux, kp, kd, ref_time,
-        inv_ref_time, obs_error_scale, k_distance, k_rate, _pad2,
+        inv_ref_time, obs_error_scale, k_distance, k_rate, residual_fade,
     )
 }
 
@@ -116,7 +117,7 @@ impl GpuParams {
             obs_error_scale: prm.obs_error_scale as f32,
             k_distance: prm.k_distance as f32,
             k_rate: prm.k_rate as f32,
-            _pad2: 0,
+            residual_fade: prm.residual_fade as f32,
         };
         g.set_control(&ctrl);
         g

@@ -62,16 +62,15 @@ pub fn load_run(dir: &Path) -> Result<RunCurves> {
     Ok(RunCurves { dir: dir.to_path_buf(), group: group_of(dir), reward, eval_error })
 }
 
-/// Mean and standard deviation across runs, point by point over the common length.
-fn band(curves: &[&Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
-    let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+/// Mean and standard deviation (population) across curves, point by point over their common length.
+pub fn band<C: AsRef<[(f64, f64)]>>(curves: &[C]) -> Vec<(f64, f64, f64)> {
+    let len = curves.iter().map(|c| c.as_ref().len()).min().unwrap_or(0);
     (0..len)
         .map(|i| {
-            let x = curves[0][i].0;
-            let ys: Vec<f64> = curves.iter().map(|c| c[i].1).collect();
+            let ys: Vec<f64> = curves.iter().map(|c| c.as_ref()[i].1).collect();
             let m = ys.iter().sum::<f64>() / ys.len() as f64;
             let var = ys.iter().map(|y| (y - m) * (y - m)).sum::<f64>() / ys.len() as f64;
-            (x, m, var.sqrt())
+            (curves[0].as_ref()[i].0, m, var.sqrt())
         })
         .collect()
 }
@@ -241,7 +240,7 @@ where
                     poly.extend(b.iter().rev().map(|&(x, m, s)| (x, ((m - s) * y_scale).max(if log_y { y0 } else { f64::MIN }))));
                     chart.draw_series(std::iter::once(Polygon::new(poly, c.mix(0.18)))).map_err(err)?;
                 }
-                let label = if *nruns > 1 { format!("{name} ({nruns} runs)") } else { name.clone() };
+                let label = format!("{name} ({nruns} run{})", if *nruns == 1 { "" } else { "s" });
                 chart
                     .draw_series(LineSeries::new(b.iter().map(|&(x, m, _)| (x, (m * y_scale).max(if log_y { y0 } else { f64::MIN }))), c.stroke_width(2)))
                     .map_err(err)?

@@ -10,7 +10,7 @@
 //! Without a spec: one reward and one error figure of every group. Each figure is written as PNG
 //! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers.
 use crate::metrics::read_metrics;
-use crate::plot::{figure, Band, Panel};
+use crate::plot::{band, figure, Band, Panel};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -154,17 +154,6 @@ pub fn smooth(c: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
             let lo = (i + 1).saturating_sub(w);
             let s = &c[lo..=i];
             (c[i].0, s.iter().map(|p| p.1).sum::<f64>() / s.len() as f64)
-        })
-        .collect()
-}
-
-/// Point-by-point mean and spread of curves over their common length.
-fn band(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
-    let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
-    (0..len)
-        .map(|i| {
-            let (m, s) = mean_std(&curves.iter().map(|c| c[i].1).collect::<Vec<_>>());
-            (curves[0][i].0, m, s)
         })
         .collect()
 }

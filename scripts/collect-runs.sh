@@ -7,6 +7,11 @@ src=${1:?usage: collect-runs.sh SRC DST}
 dst=${2:?usage: collect-runs.sh SRC DST}
 find "$src" -name metrics.csv -printf '%h\n' | sort | while read -r run; do
   rel=${run#"$src"/}
+  # A run still going (or killed before its end) has no final evaluation: leave it out.
+  if [ ! -f "$run/eval.json" ]; then
+    echo "skipping $rel: not finished (no eval.json)" >&2
+    continue
+  fi
   mkdir -p "$dst/$rel"
   for f in config.toml run.json metrics.csv eval.json eval_steps.csv; do
     [ -f "$run/$f" ] && cp "$run/$f" "$dst/$rel/$f"

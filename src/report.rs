@@ -242,6 +242,10 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
                 bands.push((g.clone(), curves.len(), band(&curves)));
             }
         }
+        if bands.is_empty() {
+            eprintln!("report: figure {}: none of its groups has a run, not drawn", f.name);
+            continue;
+        }
         let panel = match f.kind {
             FigureKind::Reward => Panel {
                 title: f.title.clone(),

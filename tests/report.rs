@@ -46,7 +46,8 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     std::fs::write(
         &spec,
         "[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
-         [[figure]]\nname = \"fig-error\"\nkind = \"error\"\ntitle = \"error\"\ngroups = [\"paper-a\"]\n",
+         [[figure]]\nname = \"fig-error\"\nkind = \"error\"\ntitle = \"error\"\ngroups = [\"paper-a\"]\n\n\
+         [[figure]]\nname = \"fig-empty\"\nkind = \"error\"\ntitle = \"nothing yet\"\ngroups = [\"paper-missing\"]\n",
     )
     .unwrap();
     let out = root.path().join("out");
@@ -67,6 +68,8 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
         let m = std::fs::metadata(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(m.len() > 100, "{f} is empty");
     }
+    // A figure none of whose groups has a run yet is named and not drawn (no empty axes).
+    assert!(err.contains("fig-empty") && !out.join("fig-empty.png").exists(), "{err}");
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let groups = s["groups"].as_array().unwrap();
     let a = groups.iter().find(|g| g["group"] == "paper-a").unwrap();

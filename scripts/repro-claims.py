@@ -56,7 +56,10 @@ def main():
     for g, rs in groups.items():
         cells = []
         for k in keys:
-            v = [r[k] for r in rs]
+            v = [r[k] for r in rs if r[k] == r[k]]  # a 100k-step run has no reward at 150k (NaN)
+            if not v:
+                cells.append("-")
+                continue
             m, s = st.fmean(v), st.pstdev(v)
             cells.append(f"{m:.0f} ± {s:.0f}" if k == "converged_at" else f"{m:.3g} ± {s:.2g}")
         print(f"| {g} | {len(rs)} | " + " | ".join(cells) + " |")

@@ -2,7 +2,8 @@
 """The numbers docs/REPRODUCTION.md's claims are judged on, from the runs `cspr report` reads.
 
 Per run (training reward = the mean reward per env step of each logged episode, trailing mean over
-5 episodes as in Fig. 4 and 6): the reward at 50k/100k/150k/200k steps, the first step at which it
+5 episodes as in Fig. 4 and 6): the reward at 50k/100k/150k steps and at the end, its mean over
+the whole run (unsmoothed), the first step at which it
 reaches 90% of the way from its start to its final value ("converged"), the largest fall after
 that point (a "drop"), and the last 50k steps' standard deviation of the per-episode reward.
 Then per group: mean and standard deviation over the runs.
@@ -36,7 +37,7 @@ def run_stats(d):
     ev = json.load(open(d / "eval.json"))
     return {
         "run": str(d), "steps": xs[-1], "r50k": at(50000), "r100k": at(100000), "r150k": at(150000),
-        "final": last, "converged_at": xs[k], "max_drop": drop, "tail_std": st.pstdev(tail),
+        "final": last, "mean": st.fmean(raw), "converged_at": xs[k], "max_drop": drop, "tail_std": st.pstdev(tail),
         "final_error_mm": 1e3 * ev["all"]["final_error"], "mean_error_mm": 1e3 * ev["all"]["mean_error"],
     }
 
@@ -50,7 +51,7 @@ def main():
             print(f"skipping {d}: not finished", file=sys.stderr)
             continue
         groups.setdefault(d.parent.name, []).append(run_stats(d))
-    keys = ["r50k", "r100k", "r150k", "final", "converged_at", "max_drop", "tail_std", "final_error_mm", "mean_error_mm"]
+    keys = ["r50k", "r100k", "r150k", "final", "mean", "converged_at", "max_drop", "tail_std", "final_error_mm", "mean_error_mm"]
     print("| group | runs | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 2) + "|")
     for g, rs in groups.items():

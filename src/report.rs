@@ -10,7 +10,7 @@
 //! Without a spec: one reward and one error figure of every group. Each figure is written as PNG
 //! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers.
 use crate::metrics::read_metrics;
-use crate::plot::{band, figure, Band, Panel};
+use crate::plot::{band, figure, mean_std, Band, Panel};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -135,15 +135,6 @@ pub fn read_run(dir: &Path) -> Result<RunResult> {
         reward: curves.reward,
         error: curves.eval_error,
     })
-}
-
-/// Mean and (population) standard deviation.
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = v.iter().sum::<f64>() / v.len() as f64;
-    (m, (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64).sqrt())
 }
 
 /// Moving average over `w` points (trailing, shorter at the start).

@@ -91,6 +91,8 @@ fn invalid_values_are_named() {
     assert!(err.contains("mass"), "{err}");
     let err = Config::from_toml("[task]\nresidual_fade = -0.01\n", "a.toml").unwrap_err().to_string();
     assert!(err.contains("task.residual_fade"), "{err}");
+    let err = Config::from_toml("[sac]\nactor_out_init_scale = -1.0\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("sac.actor_out_init_scale"), "{err}");
 }
 
 #[test]

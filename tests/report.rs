@@ -45,7 +45,7 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     let spec = root.path().join("spec.toml");
     std::fs::write(
         &spec,
-        "[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
+        "[curves]\nsmooth = 1\nat = [8000, 1000000]\n\n[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
          [[figure]]\nname = \"fig-error\"\nkind = \"error\"\ntitle = \"error\"\ngroups = [\"paper-a\"]\n\n\
          [[figure]]\nname = \"fig-empty\"\nkind = \"error\"\ntitle = \"nothing yet\"\ngroups = [\"paper-missing\"]\n",
     )
@@ -80,6 +80,16 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     let b = groups.iter().find(|g| g["group"] == "paper-b").unwrap();
     assert_eq!(b["runs"], 1, "the unreadable run is not counted");
     assert_eq!(s["runs"].as_array().unwrap().len(), 4);
+    // Curve statistics of the ramps -1 + i / 10 + 0.01 seed (env steps 4000 (i + 1)): 90% of the
+    // way from first to last is first reached at i = 9; the reward at 8k steps is row i = 1.
+    let c = &a["curve"];
+    assert_eq!(c["converged_at"][0].as_f64(), Some(40000.0));
+    assert_eq!(c["max_drop"][0].as_f64(), Some(0.0));
+    assert!((c["at"][0][1].as_f64().unwrap() - (-0.9 + 0.01)).abs() < 1e-12);
+    assert!((c["at"][0][2].as_f64().unwrap() - 0.01 * (2.0f64 / 3.0).sqrt()).abs() < 1e-12);
+    assert_eq!(c["at"][1][3], 0, "no run reaches 1M steps");
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(md.contains("reward at 8k") && md.contains("converged at"), "{md}");
 }
 
 #[test]

@@ -519,3 +519,31 @@ fn updates_split_over_threads_are_deterministic_and_agree_with_one_thread() {
         assert!(worst > 0.0, "{} threads gave exactly the one-thread bits", other.threads());
     }
 }
+
+#[test]
+fn a_zero_output_init_acts_zero_and_a_delayed_actor_waits_for_the_critics() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let obs = random_batch(&mut rng, 8).obs;
+    let det = |l: &Learner| l.actor().deterministic(&obs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let weights = |m: &Mlp| m.params().iter().map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>();
+    let cfg = SacConfig { actor_out_init_scale: 0.0, actor_delay_updates: 3, ..small_cfg() };
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 5).unwrap();
+    assert!(det(&l).iter().all(|&a| a == 0.0), "the first policy's mean action is exactly 0");
+    let alpha0 = l.alpha().unwrap();
+    for i in 0..3 {
+        let (a, c) = (weights(l.actor().mlp()), weights(l.critic().mlp()));
+        let s = l.update(&random_batch(&mut rng, 32)).unwrap();
+        assert_eq!(weights(l.actor().mlp()), a, "update {i}: the actor waits");
+        assert_ne!(weights(l.critic().mlp()), c, "update {i}: the critics learn");
+        assert!(s.actor_loss.is_nan() && s.entropy.is_nan());
+        assert_eq!(l.alpha().unwrap(), alpha0, "update {i}: the temperature waits");
+    }
+    let a = weights(l.actor().mlp());
+    l.update(&random_batch(&mut rng, 32)).unwrap();
+    assert_ne!(weights(l.actor().mlp()), a, "after the delay the actor learns");
+    assert_ne!(l.alpha().unwrap(), alpha0);
+    assert!(det(&l).iter().any(|&a| a != 0.0));
+    // PyTorch's init (the default) does not start at zero.
+    let l = Learner::new(O, A, &small_cfg(), &Device::Cpu, 5).unwrap();
+    assert!(det(&l).iter().all(|&a| a != 0.0));
+}

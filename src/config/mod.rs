@@ -132,6 +132,9 @@ impl Config {
                 return Err(format!("`{name}` must be finite"));
             }
         }
+        if !(self.sac.actor_out_init_scale.is_finite() && self.sac.actor_out_init_scale >= 0.0) {
+            return Err(format!("`sac.actor_out_init_scale` must be a finite number >= 0, got {}", self.sac.actor_out_init_scale));
+        }
         if !(t.residual_fade.is_finite() && t.residual_fade >= 0.0) {
             return Err(format!("`task.residual_fade` must be a finite number >= 0, got {}", t.residual_fade));
         }

@@ -452,6 +452,14 @@ pub struct SacConfig {
     pub generic_kernels: bool,
     /// Matmul arithmetic on the CPU: `f32` or `bf16` (AMX tiles, f32 accumulation).
     pub matmul: MatmulPrecision,
+    /// The actor's output layer starts uniform in `±scale / sqrt(fan_in)` (1: PyTorch's
+    /// `nn.Linear`; 0: exactly zero, so the first policy's mean action is 0, which with a residual
+    /// action is the base controller itself).
+    pub actor_out_init_scale: f64,
+    /// The first this many updates train the critics alone (actor and temperature fixed), so the
+    /// actor starts from critics that have learned the initial policy's values (residual policy
+    /// learning's burn-in; 0: none, as stable-baselines).
+    pub actor_delay_updates: u64,
 }
 
 impl Default for SacConfig {
@@ -477,6 +485,8 @@ impl Default for SacConfig {
             cpu_chunk_rows: 512,
             generic_kernels: false,
             matmul: MatmulPrecision::F32,
+            actor_out_init_scale: 1.0,
+            actor_delay_updates: 0,
         }
     }
 }

@@ -24,7 +24,7 @@ impl Actor {
         let mut sizes = vec![obs_dim];
         sizes.extend(&cfg.actor_hidden);
         sizes.push(2 * act_dim);
-        let mlp = Mlp::new(vb, &sizes, 1, cfg.activation, kernels)?.with_precision(cfg.matmul);
+        let mlp = Mlp::with_out_init(vb, &sizes, 1, cfg.activation, kernels, cfg.actor_out_init_scale)?.with_precision(cfg.matmul);
         Self::from_mlp(mlp, act_dim, cfg.log_std_min, cfg.log_std_max)
     }
 

@@ -337,8 +337,23 @@ impl Learner {
         let mut critic = self.critic.clone();
         critic.mlp.set_params(critic_step.params.clone())?;
 
+        // Commit the critics; during `actor_delay_updates` that is the whole update.
+        self.opt_critic.commit(critic_step);
+        self.critic = critic;
+        if self.updates < cfg.actor_delay_updates {
+            return self.finish_update(rng, UpdateStats {
+                critic_loss: c.loss,
+                actor_loss: f32::NAN,
+                alpha: alpha as f32,
+                alpha_loss: f32::NAN,
+                entropy: f32::NAN,
+                q_mean: c.q_mean,
+            });
+        }
+        let critic = &self.critic;
+
         // Actor, against the updated critics.
-        let a = losses::actor_loss_split(&self.actor, &critic, &batch.obs, &eps_pi, alpha, &split)?;
+        let a = losses::actor_loss_split(&self.actor, critic, &batch.obs, &eps_pi, alpha, &split)?;
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;
@@ -359,20 +374,13 @@ impl Learner {
         };
 
         // Commit.
-        self.opt_critic.commit(critic_step);
-        self.critic = critic;
         self.opt_actor.commit(actor_step);
         self.actor = actor;
         if let Some(s) = alpha_step {
             let mut p = self.opt_alpha.commit(s);
             self.log_alpha = p.remove(0);
         }
-        self.rng_update = rng;
-        if self.updates.is_multiple_of(self.cfg.target_update_interval as u64) {
-            self.critic_target.mlp.polyak_from_on(&self.critic.mlp, self.cfg.tau, self.pool.as_deref())?;
-        }
-        self.updates += 1;
-        Ok(UpdateStats {
+        self.finish_update(rng, UpdateStats {
             critic_loss: c.loss,
             actor_loss: a.loss,
             alpha: alpha as f32,
@@ -380,6 +388,16 @@ impl Learner {
             entropy: -a.log_prob_mean,
             q_mean: c.q_mean,
         })
+    }
+
+    /// The end of every update: the noise stream advanced, the targets' Polyak step, the count.
+    fn finish_update(&mut self, rng: ChaCha8Rng, stats: UpdateStats) -> anyhow::Result<UpdateStats> {
+        self.rng_update = rng;
+        if self.updates.is_multiple_of(self.cfg.target_update_interval as u64) {
+            self.critic_target.mlp.polyak_from_on(&self.critic.mlp, self.cfg.tau, self.pool.as_deref())?;
+        }
+        self.updates += 1;
+        Ok(stats)
     }
 
     /// Matmul flops of one [`Learner::update`] at batch `b`, counting the matmuls it runs.

@@ -94,14 +94,29 @@ impl Mlp {
     /// `fc{l}.weight` `[members, in, out]` and `fc{l}.bias` `[members, 1, out]`; fresh ones are
     /// initialised like PyTorch's `nn.Linear` (uniform in `±1/sqrt(fan_in)`).
     pub fn new(vb: &VarBuilder, sizes: &[usize], members: usize, activation: Activation, kernels: Kernels) -> anyhow::Result<Self> {
+        Self::with_out_init(vb, sizes, members, activation, kernels, 1.0)
+    }
+
+    /// [`Mlp::new`] with the last layer's fresh initialisation scaled by `out_scale` (0: exactly
+    /// zero). Loaded parameters are taken as they are.
+    pub fn with_out_init(
+        vb: &VarBuilder,
+        sizes: &[usize],
+        members: usize,
+        activation: Activation,
+        kernels: Kernels,
+        out_scale: f64,
+    ) -> anyhow::Result<Self> {
         ensure!(sizes.len() >= 2, "an MLP needs at least an input and an output size");
+        ensure!(out_scale.is_finite() && out_scale >= 0.0, "the output layer's init scale must be >= 0, got {out_scale}");
         ensure!(sizes.iter().all(|&s| s > 0), "MLP layer sizes must be positive, got {sizes:?}");
         ensure!(members > 0, "an MLP needs at least one member");
         let mut layers = Vec::with_capacity(sizes.len() - 1);
         for (l, w) in sizes.windows(2).enumerate() {
             let (fan_in, fan_out) = (w[0], w[1]);
-            let bound = 1.0 / (fan_in as f64).sqrt();
-            let init = Init::Uniform { lo: -bound, up: bound };
+            let last = l + 2 == sizes.len();
+            let bound = if last { out_scale } else { 1.0 } / (fan_in as f64).sqrt();
+            let init = if bound > 0.0 { Init::Uniform { lo: -bound, up: bound } } else { Init::Const(0.0) };
             let vl = vb.pp(format!("fc{l}"));
             layers.push(Dense {
                 weight: vl.get_with_hints((members, fan_in, fan_out), "weight", init)?,

@@ -8,8 +8,12 @@
 //! the seeds of each group, smoothed over `smooth` log rows; `error`: the evaluation error against
 //! time within the episode, mean over the evaluation set and spread over seeds) and its groups.
 //! Without a spec: one reward and one error figure of every group. Each figure is written as PNG
-//! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers.
+//! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers, and
+//! the training-reward curve statistics of `curve` (the spec's `[curves]`).
+pub mod curve;
+
 use crate::metrics::read_metrics;
+use curve::{curve_stats, CurveSpec, CurveStats};
 use crate::plot::{band, figure, mean_std, Band, Panel};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -22,6 +26,9 @@ use std::path::{Path, PathBuf};
 pub struct ReportSpec {
     #[serde(default)]
     pub figure: Vec<FigureSpec>,
+    /// Settings of the training-reward curve statistics in the summary.
+    #[serde(default)]
+    pub curves: CurveSpec,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -72,6 +79,8 @@ pub struct RunResult {
     pub success: f64,
     pub holdable_final_error: f64,
     pub holdable_success: f64,
+    /// Statistics of the training-reward curve (None: no rows).
+    pub curve: Option<CurveStats>,
     /// Training reward per log row: (env steps, mean reward per step).
     #[serde(skip)]
     pub reward: Vec<(f64, f64)>,
@@ -104,8 +113,9 @@ pub fn find_runs(roots: &[PathBuf]) -> Vec<PathBuf> {
     out
 }
 
-/// Reads one finished run (metrics.csv, eval.json, eval_steps.csv, run.json).
-pub fn read_run(dir: &Path) -> Result<RunResult> {
+/// Reads one finished run (metrics.csv, eval.json, eval_steps.csv, run.json); its reward curve's
+/// statistics under `curves`.
+pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
     let curves = crate::plot::load_run(dir)?;
     let eval_path = dir.join("eval.json");
     let text = std::fs::read_to_string(&eval_path).with_context(|| format!("{}: no final evaluation", eval_path.display()))?;
@@ -132,6 +142,7 @@ pub fn read_run(dir: &Path) -> Result<RunResult> {
         success: num(&e["all"]["success_rate"], "all.success_rate")?,
         holdable_final_error: num(&e["holdable"]["final_error"], "holdable.final_error")?,
         holdable_success: num(&e["holdable"]["success_rate"], "holdable.success_rate")?,
+        curve: curve_stats(&curves.reward, curves_spec),
         reward: curves.reward,
         error: curves.eval_error,
     })
@@ -164,9 +175,45 @@ pub struct GroupSummary {
     pub holdable_final_error_std: f64,
     pub wall_s_mean: f64,
     pub wall_s_std: f64,
+    /// Mean and std over the runs of each curve statistic (runs without the value left out).
+    pub curve: CurveSummary,
 }
 
-fn summarize(group: &str, runs: &[&RunResult]) -> GroupSummary {
+/// (mean, std) over a group's runs of each `CurveStats` field; `at` as (step, mean, std, runs).
+#[derive(Debug, Clone, Serialize)]
+pub struct CurveSummary {
+    pub at: Vec<(u64, f64, f64, usize)>,
+    pub last: (f64, f64),
+    pub mean: (f64, f64),
+    pub converged_at: (f64, f64),
+    pub max_drop: (f64, f64),
+    pub tail_std: (f64, f64),
+}
+
+fn summarize_curves(runs: &[&RunResult], spec: &CurveSpec) -> CurveSummary {
+    let stats: Vec<&CurveStats> = runs.iter().filter_map(|r| r.curve.as_ref()).collect();
+    let ms = |f: &dyn Fn(&CurveStats) -> f64| mean_std(&stats.iter().map(|c| f(c)).collect::<Vec<_>>());
+    let at = spec
+        .at
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| {
+            let v: Vec<f64> = stats.iter().filter_map(|c| c.at.get(i).and_then(|a| a.1)).collect();
+            let (m, s) = mean_std(&v);
+            (x, m, s, v.len())
+        })
+        .collect();
+    CurveSummary {
+        at,
+        last: ms(&|c| c.last),
+        mean: ms(&|c| c.mean),
+        converged_at: ms(&|c| c.converged_at),
+        max_drop: ms(&|c| c.max_drop),
+        tail_std: ms(&|c| c.tail_std),
+    }
+}
+
+fn summarize(group: &str, runs: &[&RunResult], curves: &CurveSpec) -> GroupSummary {
     let col = |f: &dyn Fn(&RunResult) -> f64| runs.iter().map(|r| f(r)).collect::<Vec<_>>();
     let (fe, fs) = mean_std(&col(&|r| r.final_error));
     let (me, ms) = mean_std(&col(&|r| r.mean_error));
@@ -185,6 +232,7 @@ fn summarize(group: &str, runs: &[&RunResult]) -> GroupSummary {
         holdable_final_error_std: hs,
         wall_s_mean: we,
         wall_s_std: ws,
+        curve: summarize_curves(runs, curves),
     }
 }
 
@@ -195,9 +243,11 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
     if dirs.is_empty() {
         bail!("no run directories (with metrics.csv) under {:?}", roots);
     }
+    let default_spec = ReportSpec::default();
+    let curves_spec = &spec.unwrap_or(&default_spec).curves;
     let mut runs = Vec::new();
     for d in &dirs {
-        match read_run(d) {
+        match read_run(d, curves_spec) {
             Ok(r) => runs.push(r),
             Err(e) => eprintln!("report: skipping {}: {e:#}", d.display()),
         }
@@ -210,13 +260,14 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
         groups.entry(r.group.clone()).or_default().push(r);
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let default_spec = ReportSpec {
+    let default_figures = ReportSpec {
+        curves: curves_spec.clone(),
         figure: vec![
             FigureSpec { name: "reward".into(), kind: FigureKind::Reward, title: "Training reward".into(), groups: groups.keys().cloned().collect(), smooth: 1 },
             FigureSpec { name: "error".into(), kind: FigureKind::Error, title: "Evaluation error during the episode".into(), groups: groups.keys().cloned().collect(), smooth: 1 },
         ],
     };
-    let spec = spec.unwrap_or(&default_spec);
+    let spec = spec.unwrap_or(&default_figures);
     let mut written = Vec::new();
     for f in &spec.figure {
         let mut bands: Vec<Band> = Vec::new();
@@ -261,18 +312,18 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
             written.push(p);
         }
     }
-    let summaries: Vec<GroupSummary> = groups.iter().map(|(g, rs)| summarize(g, rs)).collect();
+    let summaries: Vec<GroupSummary> = groups.iter().map(|(g, rs)| summarize(g, rs, &spec.curves)).collect();
     let json = serde_json::json!({ "groups": summaries, "runs": runs });
     let p = out.join("summary.json");
     crate::io::write_atomic(&p, serde_json::to_string_pretty(&json)?.as_bytes())?;
     written.push(p);
     let p = out.join("summary.md");
-    crate::io::write_atomic(&p, summary_markdown(&summaries, &runs).as_bytes())?;
+    crate::io::write_atomic(&p, summary_markdown(&summaries, &runs, &spec.curves).as_bytes())?;
     written.push(p);
     Ok(written)
 }
 
-fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult]) -> String {
+fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveSpec) -> String {
     let mm = |x: f64| x * 1e3;
     let mut s = String::from(
         "| group | runs | final error, mm (mean ± std over seeds) | holdable final error, mm | mean error over the episode, mm | success | wall time per run, s |\n|---|---|---|---|---|---|---|\n",
@@ -307,6 +358,43 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult]) -> String {
             mm(r.final_error_median),
             mm(r.mean_error),
             100.0 * r.success
+        ));
+    }
+    s.push_str(&curve_markdown(groups, runs, curves));
+    s
+}
+
+/// The curve statistics: one table of groups (mean ± std over runs), one of runs.
+fn curve_markdown(groups: &[GroupSummary], runs: &[RunResult], spec: &CurveSpec) -> String {
+    let f = |x: f64| if x.is_finite() { format!("{x:.3}") } else { "-".into() };
+    let pm = |(m, s): (f64, f64)| if m.is_finite() { format!("{m:.3} ± {s:.3}") } else { "-".into() };
+    let steps = |(m, s): (f64, f64)| if m.is_finite() { format!("{m:.0} ± {s:.0}") } else { "-".into() };
+    let at_cols: String = spec.at.iter().map(|x| format!(" reward at {}k |", x / 1000)).collect();
+    let head = format!(
+        "|{at_cols} reward at the end | mean reward over the run (unsmoothed) | converged at (env steps) | largest drop after | std over the last {}k steps (unsmoothed) |",
+        spec.tail_steps / 1000
+    );
+    let rule = "|---".repeat(spec.at.len() + 5);
+    let mut s = format!(
+        "\nTraining-reward curves ({}-row trailing mean; converged = {:.0}% of the way from the first to the last value):\n\n| group | runs {head}\n|---|---{rule}|\n",
+        spec.smooth,
+        100.0 * spec.converged_fraction
+    );
+    for g in groups {
+        let c = &g.curve;
+        let at: String = c.at.iter().map(|a| if a.3 > 0 { format!(" {} |", pm((a.1, a.2))) } else { " - |".into() }).collect();
+        s.push_str(&format!(
+            "| {} | {} |{at} {} | {} | {} | {} | {} |\n",
+            g.group, g.runs, pm(c.last), pm(c.mean), steps(c.converged_at), pm(c.max_drop), pm(c.tail_std)
+        ));
+    }
+    s.push_str(&format!("\n| run {head}\n|---{rule}|\n"));
+    for r in runs {
+        let Some(c) = &r.curve else { continue };
+        let at: String = c.at.iter().map(|a| format!(" {} |", a.1.map(f).unwrap_or_else(|| "-".into()))).collect();
+        s.push_str(&format!(
+            "| {} |{at} {} | {} | {:.0} | {} | {} |\n",
+            r.dir.display(), f(c.last), f(c.mean), c.converged_at, f(c.max_drop), f(c.tail_std)
         ));
     }
     s

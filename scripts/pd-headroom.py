@@ -1,0 +1,106 @@
+#!/usr/bin/env python3
+"""A probe of issue 12's headroom: do simple nonlinear feedback laws beat the tuned PD?
+
+A numpy prototype, not cspr's physics: the README's closed loop (RK4 at 5 ms, walls, Table 1's
+robot) with cspr's controller structure (a desired acceleration, the force m (a_d - g), the exact
+box-constrained least-squares tensions in [0, 20] N) and its own 200 random start/target pairs
+over 10-s episodes (cspr's evaluation set is not reproduced here; only ratios to the PD on the
+same pairs are meaningful). Compared with the tuned PD (omega_n 12, zeta 0.8): a gain schedule
+(omega from w_far far away to w_near close in), a square-root braking law (the desired speed
+toward the target sqrt(2 a_b eps), capped by k_lin eps, tracked with gain k_v) and the same law with
+a weaker braking deceleration when the target is above (only gravity pulls down).
+
+    python3 scripts/pd-headroom.py        # about 30 s on one core (numpy)
+"""
+import numpy as np
+
+A = np.array([[0.0, -0.3], [0.0, 0.3]]); m = 0.5; g = np.array([9.81, 0.0]); dt = 0.005; t_hi = 20.0
+lo = np.array([0.005, -0.6]); hi = np.array([1.5, 0.6])
+
+
+def units(p):
+    d = A[None] - p[:, None]; L = np.linalg.norm(d, axis=2, keepdims=True)
+    return np.where(L > 1e-9, d / np.where(L > 1e-9, L, 1), 0.0)
+
+
+def residual(E, t, f):
+    return np.sum((t[:, 0:1] * E[:, 0] + t[:, 1:2] * E[:, 1] - f) ** 2, axis=1)
+
+
+def edge(e_fixed, t_fixed, e_free, f):
+    n2 = np.sum(e_free ** 2, 1); r = f - e_fixed * t_fixed[:, None]
+    return np.where(n2 > 0, np.clip(np.sum(e_free * r, 1) / np.where(n2 > 0, n2, 1), 0, t_hi), 0.0)
+
+
+def box_lsq(E, f):
+    """min |t1 e1 + t2 e2 - f|^2 over 0 <= t <= t_hi: the interior solve, else the best edge."""
+    e1, e2 = E[:, 0], E[:, 1]
+    det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+    ok = np.abs(det) > 1e-12 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    dd = np.where(ok, det, 1)
+    t = np.stack([(f[:, 0] * e2[:, 1] - e2[:, 0] * f[:, 1]) / dd, (e1[:, 0] * f[:, 1] - f[:, 0] * e1[:, 1]) / dd], 1)
+    inside = ok & np.all((t >= 0) & (t <= t_hi), 1)
+    best_r = np.where(inside, residual(E, t, f), np.inf); best = np.where(inside[:, None], t, 0.0)
+    z = np.zeros(len(f)); h = np.full(len(f), t_hi)
+    for c in [np.stack([z, edge(e1, z, e2, f)], 1), np.stack([h, edge(e1, h, e2, f)], 1),
+              np.stack([edge(e2, z, e1, f), z], 1), np.stack([edge(e2, h, e1, f), h], 1)]:
+        r = residual(E, c, f); better = r < best_r
+        best = np.where(better[:, None], c, best); best_r = np.where(better, r, best_r)
+    return best
+
+
+def accel(p, t):
+    E = units(p); return (t[:, 0:1] * E[:, 0] + t[:, 1:2] * E[:, 1]) / m + g
+
+
+def rk4(p, v, t):
+    k1p, k1v = v, accel(p, t); k2p, k2v = v + k1v * dt / 2, accel(p + k1p * dt / 2, t)
+    k3p, k3v = v + k2v * dt / 2, accel(p + k2p * dt / 2, t); k4p, k4v = v + k3v * dt, accel(p + k3p * dt, t)
+    return p + (k1p + 2 * k2p + 2 * k3p + k4p) * dt / 6, v + (k1v + 2 * k2v + 2 * k3v + k4v) * dt / 6
+
+
+def walls(p, v):
+    q = np.clip(p, lo, hi); return q, np.where(p < lo, np.maximum(v, 0), np.where(p > hi, np.minimum(v, 0), v))
+
+
+def mean_error_mm(ctrl, n=200, seed=1, steps=2000):
+    r = np.random.default_rng(seed)
+    p = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1); pd = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
+    p, v = walls(p, np.zeros_like(p)); total = 0.0
+    for _ in range(steps):
+        t = box_lsq(units(p), m * (ctrl(p, v, pd) - g))
+        p, v = walls(*rk4(p, v, t)); total += np.linalg.norm(pd - p, axis=1).mean()
+    return 1e3 * total / steps
+
+
+def pd_law(wn, z):
+    return lambda p, v, pd: wn * wn * (pd - p) - 2 * z * wn * v
+
+
+def scheduled(w_far, w_near, r0, z):
+    def c(p, v, pd):
+        e = pd - p; w = w_far + (w_near - w_far) * r0 / (r0 + np.linalg.norm(e, axis=1, keepdims=True))
+        return w * w * e - 2 * z * w * v
+    return c
+
+
+def sqrt_braking(ab_up, ab_down, kv, k_lin):
+    def c(p, v, pd):
+        e = pd - p; eps = np.linalg.norm(e, axis=1, keepdims=True)
+        ab = np.where(e[:, :1] < 0, ab_up, ab_down)
+        return kv * (e / np.maximum(eps, 1e-12) * np.minimum(np.sqrt(2 * ab * eps), k_lin * eps) - v)
+    return c
+
+
+if __name__ == "__main__":
+    base = mean_error_mm(pd_law(12, 0.8))
+    print(f"tuned PD (omega_n 12, zeta 0.8): {base:.3f} mm")
+    laws = [("gain schedule 12 -> 24 within 5 cm, zeta 0.8", scheduled(12, 24, 0.05, 0.8)),
+            ("gain schedule 10 -> 30 within 3 cm, zeta 0.9", scheduled(10, 30, 0.03, 0.9)),
+            ("sqrt braking a_b 10, k_v 40, k_lin 10", sqrt_braking(10, 10, 40, 10)),
+            ("sqrt braking a_b 10, k_v 30, k_lin 8", sqrt_braking(10, 10, 30, 8)),
+            ("sqrt braking a_b 8 up / 15 down, k_v 40, k_lin 10", sqrt_braking(8, 15, 40, 10)),
+            ("sqrt braking a_b 8 up / 25 down, k_v 40, k_lin 10", sqrt_braking(8, 25, 40, 10))]
+    for name, law in laws:
+        e = mean_error_mm(law)
+        print(f"{name}: {e:.3f} mm ({e / base:.3f} x the tuned PD)")

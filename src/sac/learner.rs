@@ -337,10 +337,10 @@ impl Learner {
         let mut critic = self.critic.clone();
         critic.mlp.set_params(critic_step.params.clone())?;
 
-        // Commit the critics; during `actor_delay_updates` that is the whole update.
-        self.opt_critic.commit(critic_step);
-        self.critic = critic;
+        // During `actor_delay_updates` the critics' step is the whole update.
         if self.updates < cfg.actor_delay_updates {
+            self.opt_critic.commit(critic_step);
+            self.critic = critic;
             return self.finish_update(rng, UpdateStats {
                 critic_loss: c.loss,
                 actor_loss: f32::NAN,
@@ -350,10 +350,9 @@ impl Learner {
                 q_mean: c.q_mean,
             });
         }
-        let critic = &self.critic;
 
         // Actor, against the updated critics.
-        let a = losses::actor_loss_split(&self.actor, critic, &batch.obs, &eps_pi, alpha, &split)?;
+        let a = losses::actor_loss_split(&self.actor, &critic, &batch.obs, &eps_pi, alpha, &split)?;
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;
@@ -374,6 +373,8 @@ impl Learner {
         };
 
         // Commit.
+        self.opt_critic.commit(critic_step);
+        self.critic = critic;
         self.opt_actor.commit(actor_step);
         self.actor = actor;
         if let Some(s) = alpha_step {

@@ -265,13 +265,32 @@ where
         }};
     }
     if log_y {
-        let mut chart = builder.build_cartesian_2d(x0..x1, (y0 * 0.8..y1 * 1.25).log_scale()).map_err(err)?;
+        let (lo, hi) = (y0 * 0.8, y1 * 1.25);
+        let mut chart = builder.build_cartesian_2d(x0..x1, (lo..hi).log_scale().with_key_points(log_ticks(lo, hi))).map_err(err)?;
         series!(chart);
     } else {
         let mut chart = builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad)).map_err(err)?;
         series!(chart);
     }
     Ok(())
+}
+
+/// Ticks at 1, 2 and 5 of every decade within [lo, hi] (plotters' own log ticks label decades,
+/// which leaves a curve between two of them unreadable).
+pub fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    for e in lo.log10().floor() as i32..=hi.log10().ceil() as i32 {
+        for m in [1.0, 2.0, 5.0] {
+            let v = m * 10f64.powi(e);
+            if v >= lo && v <= hi {
+                out.push(v);
+            }
+        }
+    }
+    out
 }
 
 /// 1200 -> "1.2k", 3000000 -> "3M".
@@ -285,4 +304,16 @@ fn trim(v: f64) -> String {
     let s = format!("{v:.3}");
     let s = s.trim_end_matches('0').trim_end_matches('.');
     if s == "-0" { "0".into() } else { s.to_string() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_ticks;
+
+    #[test]
+    fn log_ticks_are_one_two_five_per_decade_inside_the_range() {
+        assert_eq!(log_ticks(0.3, 60.0), vec![0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0]);
+        assert_eq!(log_ticks(1.0, 1.0), Vec::<f64>::new());
+        assert!(log_ticks(0.0, 10.0).is_empty());
+    }
 }

@@ -1,7 +1,7 @@
 //! `cspr plot`: training reward against env steps (mean and spread across the seeds of a group,
 //! the paper's Fig. 4) beside the evaluation error against the step of the episode (Fig. 5);
 //! groups drawn together compare settings (Fig. 6: Euler against RK4).
-use crate::metrics::read_metrics;
+use crate::metrics::{read_metrics, MetricsRow};
 use anyhow::{bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -18,17 +18,17 @@ pub struct RunCurves {
     pub reward: Vec<(f64, f64)>,
     /// (time s, mean error m) of the final evaluation.
     pub eval_error: Vec<(f64, f64)>,
+    /// `seed` in its run.json.
+    pub seed: Option<u64>,
+    /// The last row of metrics.csv (None: no rows).
+    pub last: Option<MetricsRow>,
 }
 
-/// The group of a run: `group` in its run.json (the config's name), else its directory name
-/// with a trailing `seed-N` stripped to the parent's name.
-fn group_of(dir: &Path) -> String {
-    if let Ok(text) = std::fs::read_to_string(dir.join("run.json")) {
-        if let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
-            if let Some(g) = v.get("group").and_then(|g| g.as_str()) {
-                return g.to_string();
-            }
-        }
+/// The group of a run: `group` in its run.json (`info`; the config's name), else its directory
+/// name with a trailing `seed-N` stripped to the parent's name.
+fn group_of(dir: &Path, info: Option<&serde_json::Value>) -> String {
+    if let Some(g) = info.and_then(|v| v.get("group")).and_then(|g| g.as_str()) {
+        return g.to_string();
     }
     let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     if name.starts_with("seed-") {
@@ -44,7 +44,7 @@ pub fn load_run(dir: &Path) -> Result<RunCurves> {
     if !metrics.exists() {
         bail!("{} is not a run directory (no metrics.csv)", dir.display());
     }
-    let rows = read_metrics(&metrics)?;
+    let mut rows = read_metrics(&metrics)?;
     let reward = rows.iter().map(|r| (r.env_steps as f64, r.reward_mean)).collect();
     let mut eval_error = vec![];
     let steps = dir.join("eval_steps.csv");
@@ -59,7 +59,15 @@ pub fn load_run(dir: &Path) -> Result<RunCurves> {
             }
         }
     }
-    Ok(RunCurves { dir: dir.to_path_buf(), group: group_of(dir), reward, eval_error })
+    let info = std::fs::read_to_string(dir.join("run.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    Ok(RunCurves {
+        dir: dir.to_path_buf(),
+        group: group_of(dir, info.as_ref()),
+        reward,
+        eval_error,
+        seed: info.as_ref().and_then(|v| v.get("seed")).and_then(|s| s.as_u64()),
+        last: rows.pop(),
+    })
 }
 
 /// Mean and (population) standard deviation.

@@ -12,7 +12,6 @@
 //! the training-reward curve statistics of `curve` (the spec's `[curves]`).
 pub mod curve;
 
-use crate::metrics::read_metrics;
 use curve::{curve_stats, CurveSpec, CurveStats};
 use crate::plot::{band, figure, mean_std, Band, Panel};
 use anyhow::{bail, Context, Result};
@@ -123,16 +122,11 @@ pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
     let num = |v: &serde_json::Value, what: &str| -> Result<f64> {
         v.as_f64().with_context(|| format!("{}: `{what}` missing", eval_path.display()))
     };
-    let seed = std::fs::read_to_string(dir.join("run.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v.get("seed").and_then(|s| s.as_u64()));
-    let rows = read_metrics(&dir.join("metrics.csv"))?;
-    let last = rows.last().with_context(|| format!("{}: metrics.csv has no rows", dir.display()))?;
+    let last = curves.last.as_ref().with_context(|| format!("{}: metrics.csv has no rows", dir.display()))?;
     Ok(RunResult {
         dir: dir.to_path_buf(),
         group: curves.group.clone(),
-        seed,
+        seed: curves.seed,
         env_steps: e["env_steps"].as_u64().unwrap_or(last.env_steps),
         updates: e["updates"].as_u64().unwrap_or(last.updates),
         wall_s: e["wall_s"].as_f64().unwrap_or(last.wall_s),
@@ -243,11 +237,10 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
     if dirs.is_empty() {
         bail!("no run directories (with metrics.csv) under {:?}", roots);
     }
-    let default_spec = ReportSpec::default();
-    let curves_spec = &spec.unwrap_or(&default_spec).curves;
+    let curves_spec = spec.map(|s| s.curves.clone()).unwrap_or_default();
     let mut runs = Vec::new();
     for d in &dirs {
-        match read_run(d, curves_spec) {
+        match read_run(d, &curves_spec) {
             Ok(r) => runs.push(r),
             Err(e) => eprintln!("report: skipping {}: {e:#}", d.display()),
         }
@@ -261,7 +254,7 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let default_figures = ReportSpec {
-        curves: curves_spec.clone(),
+        curves: curves_spec,
         figure: vec![
             FigureSpec { name: "reward".into(), kind: FigureKind::Reward, title: "Training reward".into(), groups: groups.keys().cloned().collect(), smooth: 1 },
             FigureSpec { name: "error".into(), kind: FigureKind::Error, title: "Evaluation error during the episode".into(), groups: groups.keys().cloned().collect(), smooth: 1 },

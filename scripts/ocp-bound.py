@@ -1,0 +1,145 @@
+#!/usr/bin/env python3
+"""How much better than the tuned PD can any controller be? Issue 12's headroom, by optimal control.
+
+For each of pd-headroom.py's 200 random start/target pairs (its seed, its numpy closed loop), the
+tension sequence of the first N steps that minimises the summed distance to the target is solved
+for with CasADi's IPOPT (direct multiple shooting: one state per step, the same RK4 step at 5 ms as
+constraints, tensions in [0, 20] N, the walls as bounds on the position; warm start: the PD's own
+trajectory). Each solution is then replayed open loop through pd-headroom.py's numpy physics
+(with its walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like
+`cspr eval` scores: the mean distance over a 20-s episode. The replay is what is reported, so a
+solver that stopped early or a model mismatch can only make the optimum look worse.
+
+IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD is kept), so the ratio printed is an upper bound on the best any controller
+(feedback or not) can reach on these pairs: the headroom is at least this large. Only ratios to
+the PD on the same pairs are meaningful (cspr's evaluation set is not reproduced here).
+
+    pip install numpy casadi
+    python3 scripts/ocp-bound.py [N=400] [pairs=200]   # about 3 s a pair on one core
+"""
+import importlib.util
+import pathlib
+import sys
+import time
+
+import casadi as ca
+import numpy as np
+
+spec = importlib.util.spec_from_file_location('headroom', pathlib.Path(__file__).with_name('pd-headroom.py'))
+h = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(h)
+
+N = int(sys.argv[1]) if len(sys.argv) > 1 else 400   # optimised steps (2 s); the PD after them
+n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
+STEPS = 4000                                           # cspr eval's 20-s episode
+TRACK_OMEGA = 40.0                                     # rad/s: the tracking PD around the plan
+SMOOTH = 1e-6                                          # m^2: |e| ~ sqrt(|e|^2 + 1 mm^2), for IPOPT's Hessian
+
+
+def pairs():
+    """pd-headroom.py's pairs (the same draws as its mean_error_mm)."""
+    r = np.random.default_rng(1)
+    p = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
+    pt = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
+    return np.clip(p, h.lo, h.hi), pt
+
+
+def closed_loop(p0, pt, plan=None):
+    """The numpy loop: the planned trajectory first, then the tuned PD; distances and tensions.
+
+    `plan` = (states (N + 1, n, 4), tensions (N, n, 2)) is tracked, not replayed blindly: the
+    planned force plus a stiff PD on the deviation from the planned state, allocated like the PD's
+    (a cable robot under fixed tensions is not stable open loop, so a replay would drift). On the
+    plan the correction is zero and the allocation returns the planned tensions exactly.
+    """
+    p, v = p0.copy(), np.zeros_like(p0)
+    err, ten = np.empty((STEPS, len(p0))), np.empty((STEPS, len(p0), 2))
+    for k in range(STEPS):
+        if plan is not None and k < len(plan[1]):
+            xs, us = plan[0][k], plan[1][k]
+            E = h.units(xs[:, :2])
+            force = us[:, 0:1] * E[:, 0] + us[:, 1:2] * E[:, 1]
+            w, z = TRACK_OMEGA, 1.0
+            force = force + h.m * (w * w * (xs[:, :2] - p) + 2 * z * w * (xs[:, 2:] - v))
+            t = h.box_lsq(h.units(p), force)
+        else:
+            t = h.box_lsq(h.units(p), h.m * (h.pd_law(12.0, 0.8)(p, v, pt) - h.g))
+        ten[k] = t
+        p, v = h.walls(*h.rk4(p, v, t))
+        err[k] = np.linalg.norm(pt - p, axis=1)
+    return err, ten
+
+
+def rk4_step():
+    """pd-headroom.py's RK4 step, symbolic: state [p, v], tensions u."""
+    x, u = ca.SX.sym('x', 4), ca.SX.sym('u', 2)
+
+    def f(s):
+        a = ca.vertcat(float(h.g[0]), float(h.g[1]))
+        for i in range(2):
+            d = ca.vertcat(h.A[i, 0] - s[0], h.A[i, 1] - s[1])
+            a = a + u[i] * d / ca.sqrt(ca.sumsqr(d) + 1e-12) / h.m
+        return ca.vertcat(s[2], s[3], a)
+
+    dt = h.dt
+    k1 = f(x); k2 = f(x + dt / 2 * k1); k3 = f(x + dt / 2 * k2); k4 = f(x + dt * k3)
+    return ca.Function('F', [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)]).map(N)
+
+
+def optimise(F, p0, pt, warm_x, warm_u):
+    opti = ca.Opti()
+    X, U = opti.variable(4, N + 1), opti.variable(2, N)
+    opti.subject_to(X[:, 1:] == F(X[:, :-1], U))
+    opti.subject_to(X[:, 0] == np.r_[p0, 0.0, 0.0])
+    opti.subject_to(opti.bounded(0.0, U, h.t_hi))
+    for j in range(2):
+        opti.subject_to(opti.bounded(h.lo[j], X[j, 1:], h.hi[j]))
+    e = X[0:2, 1:] - pt[:, None]
+    opti.minimize(ca.sum2(ca.sqrt(ca.sum1(e * e) + SMOOTH)))
+    opti.set_initial(X, warm_x)
+    opti.set_initial(U, warm_u)
+    opti.solver('ipopt', {'print_time': 0}, {'print_level': 0, 'sb': 'yes', 'max_iter': 500, 'tol': 1e-8})
+    try:
+        sol = opti.solve()
+        return sol.value(X).T, sol.value(U).T, 'solved'
+    except RuntimeError:
+        return opti.debug.value(X).T, opti.debug.value(U).T, opti.debug.stats()['return_status']
+
+
+def main():
+    p0, pt = pairs()
+    err_pd, ten_pd = closed_loop(p0, pt)
+    # the PD's states over the first N steps: the warm start
+    p, v, xs = p0.copy(), np.zeros_like(p0), [np.concatenate([p0, np.zeros_like(p0)], 1)]
+    for k in range(N):
+        p, v = h.walls(*h.rk4(p, v, ten_pd[k]))
+        xs.append(np.concatenate([p, v], 1))
+    xs = np.array(xs)
+    F, plan_x, plan_u, status, t0 = rk4_step(), np.empty((N + 1, n, 4)), np.empty((N, n, 2)), [], time.time()
+    for j in range(n):
+        plan_x[:, j], plan_u[:, j], s = optimise(F, p0[j], pt[j], xs[:, j].T, ten_pd[:N, j].T)
+        status.append(s)
+        if j % 25 == 0:
+            print(f'pair {j}: {s} ({time.time() - t0:.0f} s)', flush=True)
+    err_plan, _ = closed_loop(p0, pt, (plan_x, plan_u))
+    # The PD's own tensions are a feasible plan too (and it may use the walls, which the solver's
+    # smooth model cannot: an inelastic wall brakes for free), so the optimum is at least as good
+    # as the better of the two on every pair.
+    worse = err_plan.sum(0) > err_pd.sum(0)
+    err_opt = np.where(worse[None], err_pd, err_plan)
+    print(f'the plan is worse than the PD on {worse.sum()} pairs (kept: the PD there)')
+    hold = err_pd[-1] < 1e-3
+    print('solver:', {s: status.count(s) for s in sorted(set(status))})
+    for name, sel in [('all', np.ones(n, bool)), ('holdable', hold)]:
+        a, b = 1e3 * err_pd[:, sel].mean(), 1e3 * err_opt[:, sel].mean()
+        print(f'{name} ({sel.sum()} pairs): mean error over 20 s, tuned PD {a:.3f} mm, '
+              f'best plan {b:.3f} mm: ratio {b / a:.3f}')
+    ratio = err_opt.sum(0) / err_pd.sum(0)
+    print('per-pair ratio, percentiles 10/50/90:', np.percentile(ratio, [10, 50, 90]).round(3))
+    dx = pt[:, 0] - p0[:, 0]
+    for name, sel in [('target > 10 cm below', dx > 0.1), ('within 10 cm in height', abs(dx) <= 0.1), ('> 10 cm above', dx < -0.1)]:
+        print(f'  {name} ({sel.sum()} pairs): ratio {err_opt[:, sel].sum() / err_pd[:, sel].sum():.3f}')
+
+
+if __name__ == '__main__':
+    main()

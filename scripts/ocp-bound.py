@@ -15,7 +15,12 @@ IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD
 the PD on the same pairs are meaningful (cspr's evaluation set is not reproduced here).
 
     pip install numpy casadi
-    python3 scripts/ocp-bound.py [N=400] [pairs=200]   # about 3 s a pair on one core
+    python3 scripts/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv]   # 3-5 s a pair on one core
+
+With a third argument it also writes its pairs as a CSV that `cspr eval --pairs` reads, so the
+numpy loop can be checked against cspr's f64 reference: on the 200 pairs,
+`cspr eval --controller pd --set control.omega_n=12 --set control.zeta=0.8 --pairs PAIRS.csv
+--backend cpu` gives the script's PD numbers (4.730 mm, 4.470 mm on the 197 holdable targets).
 """
 import importlib.util
 import pathlib
@@ -108,6 +113,11 @@ def optimise(F, p0, pt, warm_x, warm_u):
 
 def main():
     p0, pt = pairs()
+    if len(sys.argv) > 3:
+        with open(sys.argv[3], 'w') as f:
+            f.write('start_x,start_y,target_x,target_y\n')
+            for a, b in zip(p0.tolist(), pt.tolist()):
+                f.write(f'{a[0]!r},{a[1]!r},{b[0]!r},{b[1]!r}\n')
     err_pd, ten_pd = closed_loop(p0, pt)
     # the PD's states over the first N steps: the warm start
     p, v, xs = p0.copy(), np.zeros_like(p0), [np.concatenate([p0, np.zeros_like(p0)], 1)]

@@ -4,7 +4,7 @@ use crate::config::{Config, ControlConfig};
 use crate::env::dynamics::{self, Params, V2};
 use crate::env::{rng, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
 use crate::sac::Actor;
-use anyhow::{Context, Result};
+use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
@@ -55,6 +55,38 @@ impl EvalSet {
         }
         set
     }
+    /// Given pairs (another tool's, say), holdability judged as for the seeded set.
+    pub fn from_pairs(cfg: &Config, starts: Vec<[f64; 2]>, targets: Vec<[f64; 2]>) -> Self {
+        let prm = Params::from_config(cfg);
+        let holdable = targets.iter().map(|&t| dynamics::holdable(V2::from(t), &prm, cfg.eval.hold_margin)).collect();
+        EvalSet { starts, targets, holdable }
+    }
+
+    /// Pairs from a CSV file with the header `start_x,start_y,target_x,target_y` (m), one pair
+    /// a row. Errors name the file and the row.
+    pub fn read_csv(cfg: &Config, path: &std::path::Path) -> Result<Self> {
+        #[derive(serde::Deserialize)]
+        struct Row {
+            start_x: f64,
+            start_y: f64,
+            target_x: f64,
+            target_y: f64,
+        }
+        let mut rd = csv::Reader::from_path(path).with_context(|| format!("cannot read the pairs file {}", path.display()))?;
+        let (mut starts, mut targets) = (vec![], vec![]);
+        for (i, row) in rd.deserialize::<Row>().enumerate() {
+            let r = row.with_context(|| {
+                format!("{}: pair {} is not start_x,start_y,target_x,target_y numbers", path.display(), i + 1)
+            })?;
+            let v = [r.start_x, r.start_y, r.target_x, r.target_y];
+            ensure!(v.iter().all(|x| x.is_finite()), "{}: pair {} has a value that is not finite: {v:?}", path.display(), i + 1);
+            starts.push([r.start_x, r.start_y]);
+            targets.push([r.target_x, r.target_y]);
+        }
+        ensure!(!starts.is_empty(), "{}: no pairs (a header start_x,start_y,target_x,target_y, then one row a pair)", path.display());
+        Ok(Self::from_pairs(cfg, starts, targets))
+    }
+
     pub fn len(&self) -> usize {
         self.starts.len()
     }

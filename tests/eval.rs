@@ -88,3 +88,42 @@ fn rollout_refuses_positions_outside_the_workspace() {
         assert!(ce.message.contains("outside the workspace"), "{}", ce.message);
     }
 }
+
+/// `cspr eval --pairs`: the seeded set written out and read back evaluates to the same report,
+/// and a malformed file is an error naming the file and the row.
+#[test]
+fn pairs_from_a_csv_file_evaluate_like_the_seeded_set() {
+    let mut cfg = Config::default();
+    cfg.task.episode_steps = 300;
+    let set = EvalSet::from_config(&cfg, 9, 4242);
+    let dir = std::env::temp_dir().join(format!("cspr-pairs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("pairs.csv");
+    let mut text = String::from("start_x,start_y,target_x,target_y\n");
+    for (s, t) in set.starts.iter().zip(&set.targets) {
+        // {:?} prints the shortest representation that reads back to the same f64
+        text += &format!("{:?},{:?},{:?},{:?}\n", s[0], s[1], t[0], t[1]);
+    }
+    std::fs::write(&path, text).unwrap();
+    let read = EvalSet::read_csv(&cfg, &path).unwrap();
+    assert_eq!(read.starts, set.starts);
+    assert_eq!(read.targets, set.targets);
+    assert_eq!(read.holdable, set.holdable);
+    let driver = Driver::Pd(&cfg.control);
+    let mut env = cspr::env::make_env(&cfg, Backend::Cpu, set.len()).unwrap();
+    let a = evaluate(&cfg, env.as_mut(), &driver, &set).unwrap();
+    let mut env = cspr::env::make_env(&cfg, Backend::Cpu, read.len()).unwrap();
+    let b = evaluate(&cfg, env.as_mut(), &driver, &read).unwrap();
+    assert_eq!(a.per_step_mean_error, b.per_step_mean_error);
+    assert_eq!(a.final_errors, b.final_errors);
+
+    std::fs::write(&path, "start_x,start_y,target_x,target_y\n0.5,0,0.2,0.1\n0.5,zero,0.2,0.1\n").unwrap();
+    let e = format!("{:#}", EvalSet::read_csv(&cfg, &path).unwrap_err());
+    assert!(e.contains("pairs.csv") && e.contains("pair 2"), "{e}");
+    std::fs::write(&path, "start_x,start_y,target_x,target_y\n").unwrap();
+    let e = format!("{:#}", EvalSet::read_csv(&cfg, &path).unwrap_err());
+    assert!(e.contains("no pairs"), "{e}");
+    let e = format!("{:#}", EvalSet::read_csv(&cfg, &dir.join("absent.csv")).unwrap_err());
+    assert!(e.contains("absent.csv"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -16,11 +16,15 @@ pub(super) struct Args {
     #[arg(long, value_enum)]
     controller: Option<Controller>,
     /// Number of start/target pairs (default: eval.episodes).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "pairs")]
     episodes: Option<usize>,
     /// Seed of the evaluation set (default: eval.seed).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "pairs")]
     seed: Option<u64>,
+    /// Evaluate on these pairs instead of the seeded set: a CSV file with the header
+    /// start_x,start_y,target_x,target_y (m), one pair a row.
+    #[arg(long)]
+    pairs: Option<PathBuf>,
     #[arg(long, value_enum)]
     backend: Option<BackendArg>,
     /// Print the report as JSON.
@@ -35,11 +39,17 @@ pub(super) fn run(a: Args) -> Result<()> {
     let device = candle_core::Device::Cpu;
     let policy = a.policy.as_deref().map(|p| Policy::load(p, &device)).transpose()?;
     let cfg = a.cfg.for_policy(policy.as_ref())?;
-    let episodes = a.episodes.unwrap_or(cfg.eval.episodes);
-    if episodes == 0 {
-        return Err(ConfigError::new("--episodes", "must be at least 1").into());
-    }
-    let set = EvalSet::from_config(&cfg, episodes, a.seed.unwrap_or(cfg.eval.seed));
+    let set = match &a.pairs {
+        Some(path) => EvalSet::read_csv(&cfg, path)?,
+        None => {
+            let episodes = a.episodes.unwrap_or(cfg.eval.episodes);
+            if episodes == 0 {
+                return Err(ConfigError::new("--episodes", "must be at least 1").into());
+            }
+            EvalSet::from_config(&cfg, episodes, a.seed.unwrap_or(cfg.eval.seed))
+        }
+    };
+    let episodes = set.len();
     let backend = a.backend.map(Backend::from).unwrap_or(cfg.eval_backend());
     let mut env = crate::env::make_env(&cfg, backend, episodes)?;
     let driver = match (&policy, a.controller) {

@@ -91,6 +91,16 @@ def rk4_step():
     return ca.Function('F', [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)]).map(N)
 
 
+def straight_line(p0, pt, duration=0.4):
+    """States along the straight line on a minimum-jerk profile (then at rest on the target) and
+    the tensions that hold the target: a warm start that knows nothing of the PD. (N + 1, n, 4), (N, n, 2)."""
+    s = np.clip(np.arange(N + 1) * h.dt / duration, 0.0, 1.0)
+    pos = p0[None] + (pt - p0)[None] * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)[:, None, None]
+    vel = np.gradient(pos, h.dt, axis=0)
+    hold = h.box_lsq(h.units(pt), -h.m * h.g[None].repeat(len(pt), 0))
+    return np.concatenate([pos, vel], 2), np.repeat(hold[None], N, 0)
+
+
 def optimise(F, p0, pt, warm_x, warm_u):
     opti = ca.Opti()
     X, U = opti.variable(4, N + 1), opti.variable(2, N)
@@ -132,12 +142,22 @@ def main():
         if j % 25 == 0:
             print(f'pair {j}: {s} ({time.time() - t0:.0f} s)', flush=True)
     err_plan, _ = closed_loop(p0, pt, (plan_x, plan_u))
+    # Where IPOPT stopped early or its plan lost to the PD (a local optimum), a second start: the
+    # straight line to the target on a minimum-jerk profile, with the tensions that hold the target.
+    retry = np.flatnonzero((np.array(status) != 'solved') | (err_plan.sum(0) > err_pd.sum(0)))
+    if len(retry):
+        line_x, line_u = straight_line(p0[retry], pt[retry])
+        for i, j in enumerate(retry):
+            x2, u2, s2 = optimise(F, p0[j], pt[j], line_x[:, i].T, line_u[:, i].T)
+            e2, _ = closed_loop(p0[j:j + 1], pt[j:j + 1], (x2[:, None], u2[:, None]))
+            if e2.sum() < err_plan[:, j].sum():
+                err_plan[:, j], status[j] = e2[:, 0], s2 + ' (second start)'
     # The PD's own tensions are a feasible plan too (and it may use the walls, which the solver's
     # smooth model cannot: an inelastic wall brakes for free), so the optimum is at least as good
     # as the better of the two on every pair.
     worse = err_plan.sum(0) > err_pd.sum(0)
     err_opt = np.where(worse[None], err_pd, err_plan)
-    print(f'the plan is worse than the PD on {worse.sum()} pairs (kept: the PD there)')
+    print(f'second starts: {len(retry)} pairs; the plan is still worse than the PD on {worse.sum()} (kept: the PD there)')
     hold = err_pd[-1] < 1e-3
     print('solver:', {s: status.count(s) for s in sorted(set(status))})
     for name, sel in [('all', np.ones(n, bool)), ('holdable', hold)]:

@@ -63,7 +63,9 @@ impl EvalSet {
     }
 
     /// Pairs from a CSV file with the header `start_x,start_y,target_x,target_y` (m), one pair
-    /// a row. Errors name the file and the row.
+    /// a row. Errors name the file and the row. The env places them as it places the seeded
+    /// set's (whose starts are drawn from `task.start_box` and may lie a hair outside the walls):
+    /// a start outside the walls is moved onto them (`rng::start_state`).
     pub fn read_csv(cfg: &Config, path: &std::path::Path) -> Result<Self> {
         #[derive(serde::Deserialize)]
         struct Row {

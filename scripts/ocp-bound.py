@@ -5,9 +5,9 @@ For each of pd-headroom.py's 200 random start/target pairs (its seed, its numpy 
 tension sequence of the first N steps that minimises the summed distance to the target is solved
 for with CasADi's IPOPT (direct multiple shooting: one state per step, the same RK4 step at 5 ms as
 constraints, tensions in [0, 20] N, the walls as bounds on the position; warm start: the PD's own
-trajectory). Each solution is then replayed open loop through pd-headroom.py's numpy physics
-(with its walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like
-`cspr eval` scores: the mean distance over a 20-s episode. The replay is what is reported, so a
+trajectory). Each solution is then tracked through pd-headroom.py's numpy physics (with its
+walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like `cspr eval`
+scores: the mean distance over a 20-s episode. That closed-loop score is what is reported, so a
 solver that stopped early or a model mismatch can only make the optimum look worse.
 
 IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD is kept), so the ratio printed is an upper bound on the best any controller
@@ -41,16 +41,10 @@ TRACK_OMEGA = 40.0                                     # rad/s: the tracking PD 
 SMOOTH = 1e-6                                          # m^2: |e| ~ sqrt(|e|^2 + 1 mm^2), for IPOPT's Hessian
 
 
-def pairs():
-    """pd-headroom.py's pairs (the same draws as its mean_error_mm)."""
-    r = np.random.default_rng(1)
-    p = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
-    pt = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
-    return np.clip(p, h.lo, h.hi), pt
-
-
 def closed_loop(p0, pt, plan=None):
-    """The numpy loop: the planned trajectory first, then the tuned PD; distances and tensions.
+    """The numpy loop: the planned trajectory first, then the tuned PD; the distance after every
+    step (STEPS, n), the states before every step (STEPS, n, 4), [p, v], and the tensions of
+    every step (STEPS, n, 2).
 
     `plan` = (states (N + 1, n, 4), tensions (N, n, 2)) is tracked, not replayed blindly: the
     planned force plus a stiff PD on the deviation from the planned state, allocated like the PD's
@@ -58,8 +52,9 @@ def closed_loop(p0, pt, plan=None):
     plan the correction is zero and the allocation returns the planned tensions exactly.
     """
     p, v = p0.copy(), np.zeros_like(p0)
-    err, ten = np.empty((STEPS, len(p0))), np.empty((STEPS, len(p0), 2))
+    err, states, ten = np.empty((STEPS, len(p0))), np.empty((STEPS, len(p0), 4)), np.empty((STEPS, len(p0), 2))
     for k in range(STEPS):
+        states[k] = np.concatenate([p, v], 1)
         if plan is not None and k < len(plan[1]):
             xs, us = plan[0][k], plan[1][k]
             E = h.units(xs[:, :2])
@@ -72,7 +67,7 @@ def closed_loop(p0, pt, plan=None):
         ten[k] = t
         p, v = h.walls(*h.rk4(p, v, t))
         err[k] = np.linalg.norm(pt - p, axis=1)
-    return err, ten
+    return err, states, ten
 
 
 def rk4_step():
@@ -122,26 +117,20 @@ def optimise(F, p0, pt, warm_x, warm_u):
 
 
 def main():
-    p0, pt = pairs()
+    p0, pt = h.pairs(n)
     if len(sys.argv) > 3:
         with open(sys.argv[3], 'w') as f:
             f.write('start_x,start_y,target_x,target_y\n')
             for a, b in zip(p0.tolist(), pt.tolist()):
                 f.write(f'{a[0]!r},{a[1]!r},{b[0]!r},{b[1]!r}\n')
-    err_pd, ten_pd = closed_loop(p0, pt)
-    # the PD's states over the first N steps: the warm start
-    p, v, xs = p0.copy(), np.zeros_like(p0), [np.concatenate([p0, np.zeros_like(p0)], 1)]
-    for k in range(N):
-        p, v = h.walls(*h.rk4(p, v, ten_pd[k]))
-        xs.append(np.concatenate([p, v], 1))
-    xs = np.array(xs)
+    err_pd, xs, ten_pd = closed_loop(p0, pt)   # the PD's trajectory: the warm start
     F, plan_x, plan_u, status, t0 = rk4_step(), np.empty((N + 1, n, 4)), np.empty((N, n, 2)), [], time.time()
     for j in range(n):
-        plan_x[:, j], plan_u[:, j], s = optimise(F, p0[j], pt[j], xs[:, j].T, ten_pd[:N, j].T)
+        plan_x[:, j], plan_u[:, j], s = optimise(F, p0[j], pt[j], xs[:N + 1, j].T, ten_pd[:N, j].T)
         status.append(s)
         if j % 25 == 0:
             print(f'pair {j}: {s} ({time.time() - t0:.0f} s)', flush=True)
-    err_plan, _ = closed_loop(p0, pt, (plan_x, plan_u))
+    err_plan, _, _ = closed_loop(p0, pt, (plan_x, plan_u))
     # Where IPOPT stopped early or its plan lost to the PD (a local optimum), a second start: the
     # straight line to the target on a minimum-jerk profile, with the tensions that hold the target.
     retry = np.flatnonzero((np.array(status) != 'solved') | (err_plan.sum(0) > err_pd.sum(0)))
@@ -149,7 +138,7 @@ def main():
         line_x, line_u = straight_line(p0[retry], pt[retry])
         for i, j in enumerate(retry):
             x2, u2, s2 = optimise(F, p0[j], pt[j], line_x[:, i].T, line_u[:, i].T)
-            e2, _ = closed_loop(p0[j:j + 1], pt[j:j + 1], (x2[:, None], u2[:, None]))
+            e2, _, _ = closed_loop(p0[j:j + 1], pt[j:j + 1], (x2[:, None], u2[:, None]))
             if e2.sum() < err_plan[:, j].sum():
                 err_plan[:, j], status[j] = e2[:, 0], s2 + ' (second start)'
     # The PD's own tensions are a feasible plan too (and it may use the walls, which the solver's

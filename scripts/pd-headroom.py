@@ -63,10 +63,16 @@ def walls(p, v):
     q = np.clip(p, lo, hi); return q, np.where(p < lo, np.maximum(v, 0), np.where(p > hi, np.minimum(v, 0), v))
 
 
-def mean_error_mm(ctrl, n=200, seed=1, steps=2000):
+def pairs(n=200, seed=1):
+    """The probe's start/target pairs: uniform over Table 1's box, starts placed inside the walls."""
     r = np.random.default_rng(seed)
     p = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1); pd = np.stack([r.uniform(0, 1, n), r.uniform(-.3, .3, n)], 1)
-    p, v = walls(p, np.zeros_like(p)); total = 0.0
+    return walls(p, np.zeros_like(p))[0], pd
+
+
+def mean_error_mm(ctrl, n=200, seed=1, steps=2000):
+    p, pd = pairs(n, seed)
+    v = np.zeros_like(p); total = 0.0
     for _ in range(steps):
         t = box_lsq(units(p), m * (ctrl(p, v, pd) - g))
         p, v = walls(*rk4(p, v, t)); total += np.linalg.norm(pd - p, axis=1).mean()

@@ -11,7 +11,7 @@ override INTEGRATOR: u32 = 1u;   // 0 euler, 1 rk4
 override REWARD: u32 = 2u;       // 0 r1, 1 r2, 2 r3
 override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate, 2 free
 override OBSERVATION: u32 = 0u;  // 0 paper, 1 relative
-override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual, 2 pd_residual
+override ACTION_MODE: u32 = 0u;  // 0 absolute, 1 residual, 2 pd_residual, 3 pd_accel_residual
 override RATE_PENALTY: bool = false;  // task.k_rate != 0: the step reads the last acceleration
 
 // The constants of one robot and task (src/env/gpu/layout.rs `GpuParams`, same layout: a test
@@ -210,11 +210,20 @@ fn compensating_tensions_at(c: Cables) -> vec2f {
     return clamp(s.t, vec2f(0.0), vec2f(prm.t_hi));
 }
 
-// The PD controller's tensions toward p_d at rest (step reference, prm.kp / prm.kd: control.wgsl):
-// the base of the pd_residual action (src/env/action.rs).
-fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
-    let a_d = desired_acceleration(p, v, p_d, vec2f(0.0), vec2f(0.0), pd_gains());
+// The PD controller's desired acceleration toward p_d at rest (step reference, prm.kp / prm.kd:
+// control.wgsl).
+fn pd_desired_acceleration(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
+    return desired_acceleration(p, v, p_d, vec2f(0.0), vec2f(0.0), pd_gains());
+}
+
+// Tensions that give the mass at p the acceleration a_d as nearly as [0, t_hi] allows.
+fn allocate(p: vec2f, a_d: vec2f) -> vec2f {
     return box_lsq_tensions(cable_units(p), required_force(a_d), prm.t_hi);
+}
+
+// The PD controller's tensions: the base of the pd_residual action (src/env/action.rs).
+fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
+    return allocate(p, pd_desired_acceleration(p, v, p_d));
 }
 
 // The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
@@ -235,13 +244,16 @@ fn tensions_at(action: vec2f, s: EnvState, c: Cables) -> vec2f {
     if (ACTION_MODE == 0u) {
         return vec2f(tension_from_action(action.x), tension_from_action(action.y));
     }
+    let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s);
+    if (ACTION_MODE == 3u) {
+        return allocate(s.p, pd_desired_acceleration(s.p, s.v, s.p_d) + action * (k * prm.inv_mass));
+    }
     var base: vec2f;
     if (ACTION_MODE == 1u) {
         base = compensating_tensions_at(c);
     } else {
         base = pd_residual_base(s.p, s.v, s.p_d);
     }
-    let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s);
     return clamp(base + k * action, vec2f(0.0), vec2f(prm.t_hi));
 }
 

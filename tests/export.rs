@@ -168,6 +168,16 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
             return act.map(|a| t_hi / 2.0 * (a + 1.0));
         }
         let e = units(p);
+        // The fade near the target: eps / (eps + residual_fade), 1 without one.
+        let eps = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2)).sqrt();
+        let fade = num("residual_fade");
+        let k = num("residual_scale") * t_hi / 2.0 * if fade > 0.0 { eps / (eps + fade) } else { 1.0 };
+        if s("action") == "pd_accel_residual" {
+            // The residual on the PD's acceleration, then the allocation: f = m (a_pd + k / m a - g).
+            let (kp, kd) = (num("pd_kp"), num("pd_kd"));
+            let f = [0, 1].map(|i| mass * (kp * (target[i] - p[i]) - kd * v[i] - g[i]) + k * act[i]);
+            return box_lsq(e, f);
+        }
         let base = if s("action") == "pd_residual" {
             // The PD controller's tensions: f = m (Kp (p_d - p) - Kd v - g), allocated by box_lsq.
             let (kp, kd) = (num("pd_kp"), num("pd_kd"));
@@ -183,10 +193,6 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
                 [(f[0] * e[1][1] - e[1][0] * f[1]) / det, (e[0][0] * f[1] - f[0] * e[0][1]) / det].map(|t| t.clamp(0.0, t_hi))
             }
         };
-        // The fade near the target: eps / (eps + residual_fade), 1 without one.
-        let eps = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2)).sqrt();
-        let fade = num("residual_fade");
-        let k = num("residual_scale") * t_hi / 2.0 * if fade > 0.0 { eps / (eps + fade) } else { 1.0 };
         [(base[0] + k * act[0]).clamp(0.0, t_hi), (base[1] + k * act[1]).clamp(0.0, t_hi)]
     };
     let add = |a: [f64; 2], b: [f64; 2], k: f64| [a[0] + b[0] * k, a[1] + b[1] * k];
@@ -240,14 +246,18 @@ fn the_documented_closed_loop_matches_cspr_rollout() {
     let dir = tempfile::tempdir().unwrap();
     let paper = Config::from_file(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/paper-r3.toml"))).unwrap();
     // fast.toml: relative observation (error x30), residual action; paper-r3: eq. 10 as is; and
-    // the residual around the PD controller.
+    // the residual around the PD controller, on its tensions and on its acceleration.
     let mut pd = Config::embedded_default().unwrap();
     pd.task.action = cspr::config::ActionMode::PdResidual;
     pd.task.residual_scale = 0.2;
     pd.task.residual_fade = 0.05;
     pd.control.omega_n = 12.0;
     pd.control.zeta = 0.8;
-    for (name, cfg) in [("fast", Config::embedded_default().unwrap()), ("paper", paper), ("pd_residual", pd)] {
+    let mut accel = pd.clone();
+    accel.task.action = cspr::config::ActionMode::PdAccelResidual;
+    accel.task.residual_scale = 1.0;
+    let configs = [("fast", Config::embedded_default().unwrap()), ("paper", paper), ("pd_residual", pd), ("pd_accel_residual", accel)];
+    for (name, cfg) in configs {
         let mut sac = cfg.sac.clone();
         sac.actor_hidden = vec![32, 32];
         let mut cfg = cfg;

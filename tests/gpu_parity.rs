@@ -306,7 +306,7 @@ fn constant_tensions_with_walls_rk4() {
 }
 
 /// The other task choices: relative observation (with a scaled error), residual actions (around
-/// the gravity-compensating tensions, and around the PD controller), the `half` tension mapping,
+/// the gravity-compensating tensions, around the PD controller, on its acceleration), the `half` tension mapping,
 /// rewards r1, r2 and r3; windowed over 600 steps like the random-action episode. Every
 /// observation component is compared (the relative error scaled back).
 #[test]
@@ -317,6 +317,7 @@ fn other_task_modes() {
         (Reward::R1, Integrator::Rk4, ActionMode::Residual),
         (Reward::R2, Integrator::Euler, ActionMode::Residual),
         (Reward::R3, Integrator::Rk4, ActionMode::PdResidual),
+        (Reward::R1, Integrator::Rk4, ActionMode::PdAccelResidual),
     ] {
         let mut cfg = config(integrator);
         cfg.task.observation = Observation::Relative;
@@ -326,9 +327,10 @@ fn other_task_modes() {
         cfg.control.zeta = 0.8;
         cfg.task.residual_scale = 0.5;
         cfg.task.reward = reward;
-        cfg.task.k_distance = if action == ActionMode::PdResidual { 0.5 } else { 0.0 };
+        let around_pd = matches!(action, ActionMode::PdResidual | ActionMode::PdAccelResidual);
+        cfg.task.k_distance = if around_pd { 0.5 } else { 0.0 };
         cfg.task.k_rate = if action == ActionMode::PdResidual { 0.05 } else { 0.0 };
-        cfg.task.residual_fade = if action == ActionMode::PdResidual { 0.02 } else { 0.0 };
+        cfg.task.residual_fade = if around_pd { 0.02 } else { 0.0 };
         cfg.robot.tension_mapping = TensionMapping::Half;
         let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
         let mut c = CpuEnv::new(&cfg, N).expect("cpu env");

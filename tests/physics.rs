@@ -720,3 +720,47 @@ fn the_residual_fades_near_the_target() {
     let s = EnvState { target, ..rest(target, &faded) };
     assert_eq!(action::tensions([0.9, -0.9], &s, &faded), action::tensions([0.0, 0.0], &s, &faded));
 }
+
+#[test]
+fn the_acceleration_residual_moves_the_pd_acceleration_and_reaches_the_tension_corners() {
+    // pd_accel_residual: the PD's desired acceleration plus k / m * a, allocated into [0, t_hi].
+    let accel = prm_with(|c| {
+        c.task.action = ActionMode::PdAccelResidual;
+        c.task.residual_scale = 1.0;
+        c.control.omega_n = 12.0;
+        c.control.zeta = 0.8;
+    });
+    let pd = Params { action: ActionMode::PdResidual, ..accel };
+    let k = accel.residual_scale * accel.t_scale / accel.mass; // m/s^2 per unit of action
+    let mut r = ChaCha8Rng::seed_from_u64(8);
+    let (mut exact, mut corners) = (0, 0);
+    for _ in 0..2000 {
+        let p = V2::new(r.random_range(0.05..1.0), r.random_range(-0.3..0.3));
+        let target = V2::new(r.random_range(0.0..1.0), r.random_range(-0.3..0.3));
+        let s = EnvState { target, v: V2::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0)), ..rest(p, &accel) };
+        assert_eq!(action::tensions([0.0, 0.0], &s, &accel), action::tensions([0.0, 0.0], &s, &pd), "no action: the PD itself");
+        let act = [r.random_range(-1.0..1.0), r.random_range(-1.0..1.0)];
+        let t = action::tensions(act, &s, &accel);
+        assert!(t.iter().all(|&x| (0.0..=accel.t_hi).contains(&x)), "tensions {t:?} outside [0, t_hi]");
+        let want = action::pd_desired_acceleration(&s, &accel) + V2::new(act[0], act[1]) * k;
+        if t.iter().all(|&x| x > 1e-9 && x < accel.t_hi - 1e-9) {
+            // Unsaturated: the allocation is exact, so the mass gets the corrected acceleration.
+            let got = dynamics::acceleration(p, t, &accel);
+            assert!((got - want).norm() < 1e-9 * (1.0 + want.norm()), "{got} vs {want}");
+            exact += 1;
+        }
+        // A correction far beyond the reachable forces lands on the box's boundary.
+        let big = Params { residual_scale: 100.0, ..accel };
+        let unit = act[0].abs().max(act[1].abs());
+        let tb = action::tensions(act.map(|a| a / unit), &s, &big);
+        if tb.iter().any(|&x| x == 0.0 || x == accel.t_hi) {
+            corners += 1;
+        }
+    }
+    assert!(exact > 100, "unsaturated cases exercised ({exact})");
+    assert_eq!(corners, 2000, "a huge correction saturates a cable");
+    // Straight down at full authority: both cables slack, free fall.
+    let s = EnvState { target: V2::new(0.5, 0.0), ..rest(V2::new(0.5, 0.0), &accel) };
+    let big = Params { residual_scale: 100.0, ..accel };
+    assert_eq!(action::tensions([1.0, 0.0], &s, &big), [0.0, 0.0]);
+}

@@ -69,6 +69,12 @@ pub enum ActionMode {
     /// 0, t_hi). The policy learns a correction of a classical controller (residual RL).
     #[serde(rename = "pd_residual")]
     PdResidual,
+    /// Residual on the PD controller's desired acceleration, before the tension allocation:
+    /// t = box_lsq(m (a_pd + residual_scale * t_hi / (2 m) * a - g)). The allocation keeps every
+    /// tension in [0, t_hi] and reaches the box's corners (free fall, full braking) where the
+    /// corrected acceleration asks for them, which a residual added to saturated tensions cannot.
+    #[serde(rename = "pd_accel_residual")]
+    PdAccelResidual,
 }
 
 /// An axis-aligned box, `x = [lo, hi]`, `y = [lo, hi]` (metres, x down).
@@ -154,9 +160,10 @@ pub struct TaskConfig {
     pub terminate_penalty: f64,
     pub observation: Observation,
     pub action: ActionMode,
-    /// Scale of the residual action (fraction of t_hi / 2).
+    /// Scale of the residual action (fraction of t_hi / 2; `pd_accel_residual`: the acceleration
+    /// that this fraction of t_hi / 2 gives the mass).
     pub residual_scale: f64,
-    /// Fades the residual (`residual`, `pd_residual`) near the target: its scale times
+    /// Fades the residual (`residual`, `pd_residual`, `pd_accel_residual`) near the target: its scale times
     /// eps / (eps + residual_fade), eps = |p_d - p| in m (0: no fade). With `pd_residual` the
     /// controller alone holds the target, so a small bias of the policy cannot cost precision.
     pub residual_fade: f64,

@@ -7,12 +7,21 @@ use super::dynamics::{
 };
 use crate::config::ActionMode;
 
-/// The PD controller's tensions at `s` toward its target at rest (the step reference, gains
-/// `prm.pd_kp`, `prm.pd_kd` from `control`): the base the `pd_residual` action adds to.
-pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
+/// The PD controller's desired acceleration at `s` toward its target at rest (the step
+/// reference, gains `prm.pd_kp`, `prm.pd_kd` from `control`).
+pub fn pd_desired_acceleration(s: &EnvState, prm: &Params) -> V2 {
     let gains = PdGains { kp: prm.pd_kp, kd: prm.pd_kd };
-    let a_d = desired_acceleration(s.p, s.v, s.target, V2::zeros(), V2::zeros(), &gains);
+    desired_acceleration(s.p, s.v, s.target, V2::zeros(), V2::zeros(), &gains)
+}
+
+/// Tensions that give the mass at `s` the acceleration `a_d` as nearly as [0, t_hi] allows.
+pub fn allocate(s: &EnvState, a_d: V2, prm: &Params) -> [f64; 2] {
     box_lsq_tensions(cable_units(s.p, prm), required_force(a_d, prm), prm.t_hi)
+}
+
+/// The PD controller's tensions at `s`: the base the `pd_residual` action adds to.
+pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
+    allocate(s, pd_desired_acceleration(s, prm), prm)
 }
 
 /// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
@@ -27,16 +36,21 @@ pub fn residual_fade_factor(s: &EnvState, prm: &Params) -> f64 {
 
 /// Tensions (N) for a sanitized normalized action at state `s`, per `task.action`:
 /// `absolute` (eq. 10), `residual` (around the gravity-compensating tensions at `p`),
-/// `pd_residual` (around the PD controller's tensions), each clipped to [0, t_hi].
+/// `pd_residual` (around the PD controller's tensions), each clipped to [0, t_hi];
+/// `pd_accel_residual` (on the PD's desired acceleration, then allocated within [0, t_hi]).
 pub fn tensions(action: [f64; 2], s: &EnvState, prm: &Params) -> [f64; 2] {
+    let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s, prm);
     let around = |base: [f64; 2]| {
-        let k = prm.residual_scale * prm.t_scale * residual_fade_factor(s, prm);
         [(base[0] + k * action[0]).clamp(0.0, prm.t_hi), (base[1] + k * action[1]).clamp(0.0, prm.t_hi)]
     };
     match prm.action {
         ActionMode::Absolute => action.map(|a| tension_from_action(a, prm)),
         ActionMode::Residual => around(compensating_tensions(s.p, prm)),
         ActionMode::PdResidual => around(pd_residual_base(s, prm)),
+        ActionMode::PdAccelResidual => {
+            let a_d = pd_desired_acceleration(s, prm) + V2::new(action[0], action[1]) * (k / prm.mass);
+            allocate(s, a_d, prm)
+        }
     }
 }
 

@@ -97,6 +97,7 @@ pub fn override_constants(prm: &Params, spec: Specialisation) -> Vec<(&'static s
         ActionMode::Absolute => 0.0,
         ActionMode::Residual => 1.0,
         ActionMode::PdResidual => 2.0,
+        ActionMode::PdAccelResidual => 3.0,
     };
     vec![
         ("WG", spec.workgroup_size as f64),

@@ -1,0 +1,1296 @@
+#!/usr/bin/env python3
+"""Stable-Baselines3 SAC on exactly cspr's environment, evaluated on cspr's evaluation set.
+
+A peer harness: it trains SB3's SAC (PyTorch, CPU, one thread by default) on the environment a cspr
+config (`configs/paper-*.toml`) describes, re-implemented here in numpy f64 operation for
+operation after cspr's CPU reference (src/env/dynamics.rs, action.rs, cpu.rs, rng.rs), and
+evaluates the trained deterministic policy the way `cspr eval` does (src/eval.rs), on the same
+100 start/target pairs, so that a cspr run and an SB3 run with the same config and seed can be
+compared run for run.
+
+Usage
+    python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --seed 1 --steps 200000 \
+        --out runs/sb3/free-r1-seed-1
+    python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --eval-only runs/sb3/free-r1-seed-1/model.zip \
+        --out runs/sb3/free-r1-seed-1/eval-again
+    python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --parity-check /tmp/cspr-run/cspr --out /tmp/parity
+    python3 scripts/sb3-peer.py --config RUN/config.toml --eval-cspr-policy RUN/policy.safetensors --out /tmp/x
+Requirements: scripts/sb3-peer-requirements.txt (stable-baselines3, torch, gymnasium, numpy).
+--set KEY=VALUE overrides a config field as `cspr --set` does (the value is parsed as TOML).
+
+Outputs (in --out)
+    config.toml         the config as resolved (defaults, overrides, --seed, --steps)
+    metrics.csv         one row per train.log_interval env steps, cspr's metrics.csv columns where SB3 has them
+                        (env_steps, updates, wall_s, reward_mean = mean reward per env step over the
+                        interval, episode_return, train_error, losses, alpha, last evaluation)
+    episodes.csv        one row per finished training episode: env_steps at its end, length, return,
+                        reward_mean (return / length), mean training error, terminated, start, target
+    evals.csv           the evaluations every train.eval_interval env steps and at the end
+    model.zip           the SB3 model (SAC.save)
+    eval.json           the final evaluation: cspr's eval.json fields ("all", "holdable") plus a
+                        "summary_mm" block (final error mean/median, mean error, in mm; success) and timings
+    eval_steps.csv      mean distance to the target over the 100 episodes at every step (step,time,mean_error in m)
+    eval_episodes.csv   per pair: start, target, holdable, final error, mean error, terminated
+
+What is the same as cspr (checked: see --parity-check)
+  * Physics: cspr's f64 functions, same operation order: e_i = (a_i - p)/|a_i - p| (zero below 1e-9 m),
+    p'' = (t1 e1 + t2 e2)/m + g, RK4 (tension held over the step) or the paper's Euler, walls /
+    terminate / free workspace handling, acceleration observed under the tension just applied (g at
+    a reset). Rewards r1/r2/r3 with k1..k4, k_distance, k_rate and terminate_penalty from the TOML.
+  * Action: `task.action = "absolute"` (eq. 10): a clamped to [-1, 1] (NaN -> 0), t = t_hi/2 (a + 1),
+    t_hi = 2 t_max (`tension_mapping = "paper"`) or t_max (`"half"`). Actions reach the env as float32,
+    as cspr's do.
+  * Observation: float32 of [p, v, a, p_d] (`observation = "paper"`), or cspr's `relative` layout
+    [s (p_d - p), v, a/|g|, p_d] with s = obs_error_scale.
+  * Reset: cspr's counter-based RNG (PCG hash of seed, env 0, episode, draw), so training episode k
+    of SB3 with --seed S starts and aims where cspr's episode k with seed S does; starts outside the
+    workspace box are clamped onto it; at rest; a = g.
+  * Episode end: terminated (workspace free/terminate: leaving the box or a non-finite state; the last
+    finite state is kept) is a terminal transition, no bootstrap; the time limit (train.episode_steps,
+    else task.episode_steps) is a truncation: SB3 gets truncated=True and, through its
+    TimeLimit.truncated info and handle_timeout_termination, bootstraps from the real last observation.
+  * Rewards are float32 in the replay buffer in both.
+  * Evaluation: eval.episodes pairs drawn with eval.seed (cspr's EvalSet::from_config, checked against
+    `cspr eval --pairs`), full task.episode_steps episodes, deterministic policy tanh(mean), errors as
+    float32 like cspr's StepOutput; final error = mean distance over the last ceil(final_fraction *
+    steps) steps; success = final error < success_threshold; an episode that terminates early keeps its
+    error at the terminal value; the "holdable" subset as cspr's (static tensions in [0, (1-hold_margin) t_hi]).
+  * SAC hyperparameters from [sac]/[train]: lr (per network: actor, critics, log-alpha), Adam betas/eps,
+    batch_size, buffer_size, tau, gamma, learning_starts (uniform random actions before it), one
+    gradient step per env step (train_freq=1, gradient_steps=1; num_envs and updates_per_iter must be 1),
+    net_arch pi = sac.actor_hidden, qf = sac.critic_hidden (two critics), activation, ent_coef
+    'auto_<alpha_init>' (or fixed alpha_init), target entropy sac.target_entropy or -dim(A) = -2,
+    target_update_interval, log-std clamp [log_std_min, log_std_max], lr_schedule constant/linear,
+    actor_out_init_scale. The first update comes, as in cspr, at the first env step where
+    env_steps >= learning_starts and the buffer holds batch_size transitions (step 256 for the paper
+    configs: 199,745 updates in 200k steps, the count cspr reports).
+
+What differs (cannot be expressed in SB3, or not worth it)
+  * SB3's order inside an update: temperature step first, then critics, then actor; cspr (after
+    stable-baselines v2): critics, actor, temperature. Both use the temperature from before the update in
+    the critic target and the actor loss, and the actor loss against the critics just updated, so the
+    difference is the order of the steps only, not what they compute.
+  * SB3's tanh log-det is log(1 - tanh(u)^2 + 1e-6); cspr uses the exact 2 (log 2 - u - softplus(-2u)).
+    The 1e-6 matters only where |tanh u| > 0.9995.
+  * Random streams (network init, exploration noise, replay sampling, warm-up actions) are SB3's/PyTorch's;
+    only the episode starts/targets are cspr's. Runs are comparable in distribution, not bit for bit.
+  * When learning_starts >= batch_size, SB3 makes its first update one env step later than cspr
+    (SB3 trains when num_timesteps > learning_starts, cspr when env_steps >= learning_starts): one
+    update fewer in the run. Not the case for the paper configs (100 < 256).
+  * Not supported (the script refuses): task.action other than "absolute" (residual / PD actions),
+    train.num_envs != 1, train.updates_per_iter != 1, sac.actor_delay_updates != 0, train.select_best,
+    train.stop_final_error, train.max_wall_s. Ignored (no meaning here): sac.cpu_chunk_rows, matmul,
+    generic_kernels, train.threads (use --threads), backend/device, checkpoints (only model.zip at the end).
+  * The env's gymnasium `reset(seed=...)` argument is ignored: the pair sequence is fixed by train.seed.
+
+Checks (--parity-check CSPR, --eval-cspr-policy; results on paper-free-r1 and paper-r3, cspr release binary)
+  * `cspr rollout --backend cpu --actions` (400 steps each: random and smooth actions, RK4 and Euler, r1/r2/r3
+    with k_rate and k_distance, the relative observation, free fall to termination, walls, one cable):
+    every row identical to ours as cspr prints it (positions etc. from its f32 observation, 9 decimals).
+  * `cspr train` with 600 random-action steps (no update), short training episodes, checkpointed: every
+    replay row (obs, action, reward, next_obs, terminated) equal to our env's, through 2 truncations /
+    14 terminations and the auto-resets, and the final f64 state bitwise equal (deviation 0).
+  * `cspr eval --controller pd` on its seeded set and on our pairs (--pairs): identical reports, so the
+    100 evaluation pairs are cspr's.
+  * A cspr policy.safetensors evaluated by `cspr eval` and by this evaluator (numpy f32 MLP): for a
+    smooth (PD-like) policy the metrics agree to ~1e-8 relative and the per-step curve to the printing
+    resolution; for a chattering trained policy to ~0.1-0.4 % (f32 summation-order noise in the
+    actions, amplified by the closed loop from step 5 on).
+
+Timing: torch.set_num_threads(--threads, default 1); OMP/MKL/OpenBLAS threads are set to the same
+count before torch is imported. The numpy env step costs about 0.2 ms (about 40 s per 200k steps,
+some 2 % of a run); a full evaluation about 2.5 s.
+"""
+import argparse
+import copy
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+
+def _early_threads():
+    n = "1"
+    for i, a in enumerate(sys.argv):
+        if a == "--threads" and i + 1 < len(sys.argv):
+            n = sys.argv[i + 1]
+        elif a.startswith("--threads="):
+            n = a.split("=", 1)[1]
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(k, n)
+
+
+_early_threads()
+
+import numpy as np  # noqa: E402
+
+try:
+    import tomllib  # noqa: E402
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib  # noqa: E402
+
+# --------------------------------------------------------------------------------------------
+# Config: cspr's defaults (src/config/parts.rs), the TOML on top, then --set overrides.
+# --------------------------------------------------------------------------------------------
+
+PAPER_BOX = {"x": [0.0, 1.0], "y": [-0.3, 0.3]}
+DEFAULTS = {
+    "robot": {"anchor1": [0.0, -0.3], "anchor2": [0.0, 0.3], "mass": 0.5, "gravity": [9.81, 0.0],
+              "t_max": 10.0, "tension_mapping": "paper"},
+    "task": {"dt": 0.005, "episode_steps": 4000, "integrator": "rk4", "reward": "r3",
+             "k1": 1.0, "k2": 1.0, "k3": 1.0, "k4": 10.0, "start_box": PAPER_BOX, "target_box": PAPER_BOX,
+             "workspace": "walls", "walls": {"x": [0.005, 1.5], "y": [-0.6, 0.6]}, "k_distance": 0.0,
+             "k_rate": 0.0, "free_box": {"x": [-3.0, 3.0], "y": [-3.0, 3.0]}, "terminate_penalty": 100.0,
+             "observation": "paper", "action": "absolute", "residual_scale": 1.0, "residual_fade": 0.0,
+             "obs_error_scale": 1.0},
+    "sac": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "activation": "relu",
+            "log_std_min": -20.0, "log_std_max": 2.0, "gamma": 0.99, "tau": 0.005, "lr_actor": 1e-4,
+            "lr_critic": 1e-4, "lr_alpha": 1e-4, "adam_beta1": 0.9, "adam_beta2": 0.999, "adam_eps": 1e-8,
+            "auto_alpha": True, "alpha_init": 1.0, "target_entropy": None, "target_update_interval": 1,
+            "cpu_chunk_rows": 512, "generic_kernels": False, "matmul": "f32", "actor_out_init_scale": 1.0,
+            "actor_delay_updates": 0},
+    "train": {"num_envs": 1, "updates_per_iter": 1, "batch_size": 256, "total_env_steps": 200000,
+              "learning_starts": 100, "buffer_size": 50000, "backend": "cpu", "device": "cpu", "seed": 0,
+              "log_interval": 4000, "eval_interval": 20000, "checkpoint_interval": 20000,
+              "checkpoint_replay": True, "max_wall_s": 0.0, "select_best": False, "lr_schedule": "constant",
+              "lr_final_fraction": 0.1, "episode_steps": 0, "stop_final_error": 0.0, "stop_success": 0.0,
+              "threads": 0},
+    "eval": {"episodes": 100, "seed": 12345, "success_threshold": 0.01, "final_fraction": 0.1,
+             "hold_margin": 0.0, "select_episodes": 50, "backend": "train"},
+    "control": {"omega_n": 8.0, "zeta": 1.0, "reference": "step", "reference_time": 1.0},
+}
+
+
+def merge(base, over):
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def parse_value(raw):
+    """A --set value as TOML (`cspr --set`); a bare word that is not TOML is a string."""
+    try:
+        return tomllib.loads("v = " + raw)["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def load_config(path, sets=()):
+    with open(path, "rb") as f:
+        cfg = merge(DEFAULTS, tomllib.load(f))
+    for s in sets:
+        key, _, raw = s.partition("=")
+        if not _:
+            sys.exit(f"--set {s!r} is not key=value")
+        node = cfg
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = parse_value(raw.strip())
+    return cfg
+
+
+def toml_dump(cfg):
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        raise TypeError(v)
+
+    lines = []
+    for sec, body in cfg.items():
+        lines.append(f"[{sec}]")
+        for k, v in body.items():
+            if v is not None:
+                lines.append(f"{k} = {val(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def check_supported(cfg, training):
+    t, s, tr = cfg["task"], cfg["sac"], cfg["train"]
+    bad = []
+    if t["action"] != "absolute":
+        bad.append(f"task.action = {t['action']!r} (only 'absolute' is implemented here)")
+    if t["observation"] not in ("paper", "relative"):
+        bad.append(f"task.observation = {t['observation']!r}")
+    if t["workspace"] not in ("walls", "terminate", "free"):
+        bad.append(f"task.workspace = {t['workspace']!r}")
+    if t["integrator"] not in ("rk4", "euler"):
+        bad.append(f"task.integrator = {t['integrator']!r}")
+    if t["reward"] not in ("r1", "r2", "r3"):
+        bad.append(f"task.reward = {t['reward']!r}")
+    if cfg["robot"]["tension_mapping"] not in ("paper", "half"):
+        bad.append(f"robot.tension_mapping = {cfg['robot']['tension_mapping']!r}")
+    if training:
+        if tr["num_envs"] != 1:
+            bad.append(f"train.num_envs = {tr['num_envs']} (SB3 peer: one environment)")
+        if tr["updates_per_iter"] != 1:
+            bad.append(f"train.updates_per_iter = {tr['updates_per_iter']} (SB3 peer: gradient_steps = 1)")
+        if s["actor_delay_updates"] != 0:
+            bad.append("sac.actor_delay_updates != 0 (no SB3 counterpart)")
+        if tr["select_best"]:
+            bad.append("train.select_best (not implemented here)")
+        if tr["stop_final_error"] > 0 or tr["max_wall_s"] > 0:
+            bad.append("train.stop_final_error / train.max_wall_s (not implemented here)")
+        if tr["lr_schedule"] not in ("constant", "linear"):
+            bad.append(f"train.lr_schedule = {tr['lr_schedule']!r}")
+        if s["activation"] not in ("relu", "tanh"):
+            bad.append(f"sac.activation = {s['activation']!r}")
+    if bad:
+        sys.exit("sb3-peer: unsupported config: " + "; ".join(bad))
+
+
+# --------------------------------------------------------------------------------------------
+# cspr's counter-based RNG (src/env/rng.rs), bit for bit.
+# --------------------------------------------------------------------------------------------
+
+M32 = 0xFFFFFFFF
+
+
+def pcg_hash(v):
+    state = (v * 747796405 + 2891336453) & M32
+    word = ((((state >> ((state >> 28) + 4)) ^ state) * 277803737)) & M32
+    return ((word >> 22) ^ word) & M32
+
+
+def draw_u32(seed, env, episode, k):
+    lo, hi = seed & M32, (seed >> 32) & M32
+    h = pcg_hash(lo ^ 0x9E3779B9)
+    h = pcg_hash(h ^ hi)
+    h = pcg_hash(h ^ (env & M32))
+    h = pcg_hash(h ^ (episode & M32))
+    return pcg_hash(h ^ k)
+
+
+def draw_unit(seed, env, episode, k):
+    return (draw_u32(seed, env, episode, k) >> 8) * (1.0 / 16777216.0)
+
+
+def in_box(u0, u1, b):
+    return (b["x"][0] + u0 * (b["x"][1] - b["x"][0]), b["y"][0] + u1 * (b["y"][1] - b["y"][0]))
+
+
+def sample_pair(seed, env, episode, P):
+    u = [draw_unit(seed, env, episode, k) for k in range(4)]
+    return in_box(u[0], u[1], P.start_box), in_box(u[2], u[3], P.target_box)
+
+
+# --------------------------------------------------------------------------------------------
+# Params and the physics (src/env/dynamics.rs), vectorized over environments (numpy f64 arrays
+# of shape [n]); every expression keeps cspr's operation order so results agree bit for bit.
+# --------------------------------------------------------------------------------------------
+
+MIN_CABLE_LENGTH = 1e-9
+
+
+class Params:
+    def __init__(self, cfg, episode_steps=None):
+        r, t = cfg["robot"], cfg["task"]
+        self.anchors = [tuple(map(float, r["anchor1"])), tuple(map(float, r["anchor2"]))]
+        self.mass = float(r["mass"])
+        self.gx, self.gy = map(float, r["gravity"])
+        self.t_max = float(r["t_max"])
+        self.t_hi = 2.0 * self.t_max if r["tension_mapping"] == "paper" else self.t_max
+        self.t_scale = self.t_hi / 2.0
+        self.dt = float(t["dt"])
+        self.episode_steps = int(episode_steps if episode_steps else t["episode_steps"])
+        self.integrator = t["integrator"]
+        self.reward = t["reward"]
+        self.k = [float(t["k1"]), float(t["k2"]), float(t["k3"]), float(t["k4"])]
+        self.k_distance = float(t["k_distance"])
+        self.k_rate = float(t["k_rate"])
+        self.start_box = t["start_box"]
+        self.target_box = t["target_box"]
+        self.workspace = t["workspace"]
+        self.walls = t["free_box"] if self.workspace == "free" else t["walls"]
+        self.terminate_penalty = float(t["terminate_penalty"])
+        self.observation = t["observation"]
+        self.obs_error_scale = float(t["obs_error_scale"])
+
+
+def cable_units(px, py, P):
+    out = []
+    for ax, ay in P.anchors:
+        dx = ax - px
+        dy = ay - py
+        ln = np.sqrt(dx * dx + dy * dy)
+        ok = ln > MIN_CABLE_LENGTH
+        safe = np.where(ok, ln, 1.0)
+        out.append((np.where(ok, dx / safe, 0.0), np.where(ok, dy / safe, 0.0)))
+    return out
+
+
+def acceleration(px, py, t0, t1, P):
+    (e1x, e1y), (e2x, e2y) = cable_units(px, py, P)
+    return (e1x * t0 + e2x * t1) / P.mass + P.gx, (e1y * t0 + e2y * t1) / P.mass + P.gy
+
+
+def euler_step(px, py, vx, vy, t0, t1, P):
+    ax, ay = acceleration(px, py, t0, t1, P)
+    dt = P.dt
+    c = 0.5 * dt * dt
+    return px + vx * dt + ax * c, py + vy * dt + ay * c, vx + ax * dt, vy + ay * dt
+
+
+def rk4_step(px, py, vx, vy, t0, t1, P):
+    h = P.dt
+    hh = 0.5 * h
+    k1vx, k1vy = acceleration(px, py, t0, t1, P)
+    k1px, k1py = vx, vy
+    k2vx, k2vy = acceleration(px + k1px * hh, py + k1py * hh, t0, t1, P)
+    k2px, k2py = vx + k1vx * hh, vy + k1vy * hh
+    k3vx, k3vy = acceleration(px + k2px * hh, py + k2py * hh, t0, t1, P)
+    k3px, k3py = vx + k2vx * hh, vy + k2vy * hh
+    k4vx, k4vy = acceleration(px + k3px * h, py + k3py * h, t0, t1, P)
+    k4px, k4py = vx + k3vx * h, vy + k3vy * h
+    s = h / 6.0
+    return (px + (k1px + k2px * 2.0 + k3px * 2.0 + k4px) * s,
+            py + (k1py + k2py * 2.0 + k3py * 2.0 + k4py) * s,
+            vx + (k1vx + k2vx * 2.0 + k3vx * 2.0 + k4vx) * s,
+            vy + (k1vy + k2vy * 2.0 + k3vy * 2.0 + k4vy) * s)
+
+
+def outside(px, py, b):
+    inside = (px >= b["x"][0]) & (px <= b["x"][1]) & (py >= b["y"][0]) & (py <= b["y"][1])
+    return ~inside
+
+
+def apply_walls(px, py, vx, vy, b):
+    finite = np.isfinite(px) & np.isfinite(py) & np.isfinite(vx) & np.isfinite(vy)
+    lo_x, hi_x, lo_y, hi_y = b["x"][0], b["x"][1], b["y"][0], b["y"][1]
+    qx = np.where(px < lo_x, lo_x, np.where(px > hi_x, hi_x, px))
+    wx = np.where(px < lo_x, np.maximum(vx, 0.0), np.where(px > hi_x, np.minimum(vx, 0.0), vx))
+    qy = np.where(py < lo_y, lo_y, np.where(py > hi_y, hi_y, py))
+    wy = np.where(py < lo_y, np.maximum(vy, 0.0), np.where(py > hi_y, np.minimum(vy, 0.0), vy))
+    cx, cy = 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
+    return (np.where(finite, qx, cx), np.where(finite, qy, cy), np.where(finite, wx, 0.0), np.where(finite, wy, 0.0))
+
+
+def reward_of(eps, P):
+    if P.reward == "r1":
+        r = -P.k[0] * eps
+    elif P.reward == "r2":
+        r = -P.k[1] * eps * eps
+    else:
+        r = P.k[2] / (1.0 + P.k[3] * eps)
+    return r - P.k_distance * eps
+
+
+def solve_tensions(px, py, fx, fy, P):
+    """[e1 e2] t = f (2x2), zero where singular (cspr's previous_tensions)."""
+    (e1x, e1y), (e2x, e2y) = cable_units(px, py, P)
+    det = e1x * e2y - e2x * e1y
+    ok = np.abs(det) >= 1e-12
+    sd = np.where(ok, det, 1.0)
+    return np.where(ok, (fx * e2y - e2x * fy) / sd, 0.0), np.where(ok, (e1x * fy - fx * e1y) / sd, 0.0)
+
+
+def static_tensions(px, py, P):
+    """Tensions holding the mass at rest at p; None where singular."""
+    (e1x, e1y), (e2x, e2y) = cable_units(np.array([px]), np.array([py]), P)
+    det = (e1x * e2y - e2x * e1y)[0]
+    if abs(det) < 1e-12:
+        return None
+    fx, fy = -P.mass * P.gx, -P.mass * P.gy
+    return ((fx * e2y[0] - e2x[0] * fy) / det, (e1x[0] * fy - fx * e1y[0]) / det)
+
+
+def holdable(px, py, P, margin):
+    t = static_tensions(px, py, P)
+    return t is not None and all(ti >= 0.0 and ti <= (1.0 - margin) * P.t_hi for ti in t)
+
+
+class Batch:
+    """n environments' states, as cspr's EnvState: p, v, a (under the last tension), target, step."""
+
+    def __init__(self, n):
+        z = np.zeros(n)
+        self.px, self.py, self.vx, self.vy, self.ax, self.ay, self.tx, self.ty = (z.copy() for _ in range(8))
+        self.step = np.zeros(n, dtype=np.int64)
+
+    def place(self, i, start, target, P):
+        """cspr's rng::start_state: at rest at start (clamped onto the workspace box), a = g."""
+        px, py, vx, vy = apply_walls(np.array([start[0]]), np.array([start[1]]), np.zeros(1), np.zeros(1), P.walls)
+        self.px[i], self.py[i], self.vx[i], self.vy[i] = px[0], py[0], vx[0], vy[0]
+        self.ax[i], self.ay[i] = P.gx, P.gy
+        self.tx[i], self.ty[i] = target
+        self.step[i] = 0
+
+    def observation(self, P):
+        """float32 [n, 8] (cspr's dynamics::observation, then the f32 cast of StepOutput)."""
+        if P.observation == "paper":
+            cols = [self.px, self.py, self.vx, self.vy, self.ax, self.ay, self.tx, self.ty]
+        else:
+            g = max(math.sqrt(P.gx * P.gx + P.gy * P.gy), 1e-12)
+            s = P.obs_error_scale
+            cols = [s * (self.tx - self.px), s * (self.ty - self.py), self.vx, self.vy, self.ax / g, self.ay / g,
+                    self.tx, self.ty]
+        return np.stack(cols, axis=1).astype(np.float32)
+
+
+def tensions_from_actions(actions, P):
+    """Sanitize (NaN -> 0, clamp to [-1, 1]) and map by eq. 10 (`absolute`). actions: [n, 2]."""
+    a = np.asarray(actions, dtype=np.float32).astype(np.float64)
+    invalid = np.isnan(a).any(axis=1)
+    a = np.clip(np.where(np.isnan(a), 0.0, a), -1.0, 1.0)
+    return P.t_scale * (a[:, 0] + 1.0), P.t_scale * (a[:, 1] + 1.0), invalid
+
+
+def sanitize_tensions(tens, P):
+    t = np.asarray(tens, dtype=np.float32).astype(np.float64)
+    invalid = np.isnan(t).any(axis=1)
+    t = np.clip(np.where(np.isnan(t), 0.0, t), 0.0, P.t_hi)
+    return t[:, 0], t[:, 1], invalid
+
+
+def advance(s, t0, t1, P):
+    """cspr's dynamics::advance on every env: integrate -> workspace -> reward -> end flags.
+    Returns (reward f64, error f64, terminated bool, truncated bool)."""
+    with np.errstate(all="ignore"):
+        if P.k_rate != 0.0:
+            tp0, tp1 = solve_tensions(s.px, s.py, (s.ax - P.gx) * P.mass, (s.ay - P.gy) * P.mass, P)
+            rate = P.k_rate * (np.abs(t0 - tp0) + np.abs(t1 - tp1))
+        else:
+            rate = 0.0
+        step = rk4_step if P.integrator == "rk4" else euler_step
+        px, py, vx, vy = step(s.px, s.py, s.vx, s.vy, t0, t1, P)
+        n = len(px)
+        terminated = np.zeros(n, dtype=bool)
+        if P.workspace == "walls":
+            px, py, vx, vy = apply_walls(px, py, vx, vy, P.walls)
+        elif P.workspace == "terminate":
+            out = outside(px, py, P.walls)
+            terminated = out
+            qx, qy, wx, wy = apply_walls(px, py, vx, vy, P.walls)
+            px, py, vx, vy = (np.where(out, qx, px), np.where(out, qy, py), np.where(out, wx, vx), np.where(out, wy, vy))
+        else:  # free
+            finite = np.isfinite(px) & np.isfinite(py) & np.isfinite(vx) & np.isfinite(vy)
+            terminated = ~finite | outside(px, py, P.walls)
+            px, py = np.where(finite, px, s.px), np.where(finite, py, s.py)
+            vx, vy = np.where(finite, vx, s.vx), np.where(finite, vy, s.vy)
+        s.px, s.py, s.vx, s.vy = px, py, vx, vy
+        s.ax, s.ay = acceleration(px, py, t0, t1, P)
+        s.step = s.step + 1
+        dx, dy = s.tx - px, s.ty - py
+        error = np.sqrt(dx * dx + dy * dy)
+        r = reward_of(error, P) - rate
+        r = np.where(terminated, r - P.terminate_penalty, r)
+        truncated = ~terminated & (s.step >= P.episode_steps)
+        return r, error, terminated, truncated
+
+
+# --------------------------------------------------------------------------------------------
+# The gymnasium env for SB3 (one cspr environment, env id 0, cspr's reset stream).
+# --------------------------------------------------------------------------------------------
+
+
+def make_gym_env(cfg, seed):
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    class CsprEnv(gym.Env):
+        metadata = {"render_modes": []}
+
+        def __init__(self):
+            super().__init__()
+            ep = cfg["train"]["episode_steps"]
+            self.P = Params(cfg, episode_steps=ep if ep > 0 else None)
+            self.seed_ = int(seed)
+            self.episode = -1
+            self.s = Batch(1)
+            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float32)
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+            self.start = self.target = None
+
+        def reset(self, *, seed=None, options=None):
+            # `seed` is ignored on purpose: the pair sequence is cspr's for train.seed.
+            super().reset(seed=None)
+            self.episode += 1
+            self.start, self.target = sample_pair(self.seed_, 0, self.episode, self.P)
+            self.s.place(0, self.start, self.target, self.P)
+            return self.s.observation(self.P)[0], {"episode_index": self.episode}
+
+        def step(self, action):
+            t0, t1, invalid = tensions_from_actions(np.reshape(action, (1, 2)), self.P)
+            r, err, term, trunc = advance(self.s, t0, t1, self.P)
+            obs = self.s.observation(self.P)[0]
+            info = {"error": float(np.float32(err[0])), "invalid_action": bool(invalid[0])}
+            return obs, float(np.float32(r[0])), bool(term[0]), bool(trunc[0]), info
+
+    return CsprEnv()
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation (src/eval.rs): the fixed pairs, full episodes, cspr's metrics.
+# --------------------------------------------------------------------------------------------
+
+
+def eval_pairs(cfg, episodes=None, seed=None):
+    P = Params(cfg)
+    n = int(episodes if episodes is not None else cfg["eval"]["episodes"])
+    sd = int(seed if seed is not None else cfg["eval"]["seed"])
+    pairs = [sample_pair(sd, i, 0, P) for i in range(n)]
+    return [p[0] for p in pairs], [p[1] for p in pairs]
+
+
+def seqsum(xs):
+    """Left-to-right f64 sum (Rust's Iterator::sum), not numpy's pairwise one."""
+    s = 0.0
+    for x in xs:
+        s += x
+    return s
+
+
+def evaluate(cfg, act_fn, starts, targets, steps=None):
+    """act_fn(obs float32 [n, 8]) -> actions float32 [n, 2] (deterministic).
+    Returns (report dict in cspr's eval.json layout, per-step mean error list, per-episode dict)."""
+    P = Params(cfg)
+    n = len(starts)
+    full_steps = P.episode_steps
+    steps = int(steps or full_steps)
+    P.episode_steps = steps  # an evaluation episode is task.episode_steps long (shortened only on request)
+    final_from = steps - min(max(int(math.ceil(steps * cfg["eval"]["final_fraction"])), 1), steps)
+    thr = float(cfg["eval"]["success_threshold"])
+    limit_tol = 1e-4 * P.t_hi
+    hold = [holdable(t[0], t[1], P, float(cfg["eval"]["hold_margin"])) for t in targets]
+    s = Batch(n)
+    for i in range(n):
+        s.place(i, starts[i], targets[i], P)
+    obs = s.observation(P)
+    sum_error = np.zeros(n)
+    sum_final = np.zeros(n)
+    sum_final_sq = np.zeros(n)
+    last_above = np.full(n, -1, dtype=np.int64)
+    peak = np.zeros(n)
+    at_limit = np.zeros(n, dtype=np.int64)
+    last_t = None
+    sum_change = np.zeros(n)
+    changes = np.zeros(n, dtype=np.int64)
+    ended = np.zeros(n, dtype=bool)
+    ended_err = np.zeros(n)
+    per_step = []
+    for k in range(steps):
+        actions = act_fn(obs)
+        t0, t1, _ = tensions_from_actions(actions, P)
+        _, err, term, _ = advance(s, t0, t1, P)
+        err32 = err.astype(np.float32).astype(np.float64)
+        live = ~ended
+        e = np.where(ended, ended_err, err32)
+        newly = live & term
+        ended_err = np.where(newly, e, ended_err)
+        ended = ended | newly
+        per_step.append(seqsum(e.tolist()) / n)
+        sum_error += e
+        if k >= final_from:
+            sum_final += e
+            sum_final_sq += e * e
+        last_above = np.where(e >= thr, k, last_above)
+        f0 = t0.astype(np.float32).astype(np.float64)
+        f1 = t1.astype(np.float32).astype(np.float64)
+        peak = np.where(live, np.maximum(peak, np.maximum(f0, f1)), peak)
+        if last_t is not None:
+            has = live & last_t[2]
+            sum_change = np.where(has, sum_change + (np.abs(f0 - last_t[0]) + np.abs(f1 - last_t[1])), sum_change)
+            changes = np.where(has, changes + 2, changes)
+            last_t = (np.where(live, f0, last_t[0]), np.where(live, f1, last_t[1]), last_t[2] | live)
+        else:
+            last_t = (f0, f1, live.copy())
+        at = lambda t: (t <= limit_tol) | (t >= P.t_hi - limit_tol)  # noqa: E731
+        at_limit = np.where(live & (at(f0) | at(f1)), at_limit + 1, at_limit)
+        # cspr auto-resets a terminated env and ignores it afterwards; here it is put back at its
+        # start (its later steps are ignored all the same), which keeps its state finite.
+        for i in np.nonzero(term | (s.step >= P.episode_steps))[0]:
+            s.place(i, starts[i], targets[i], P)
+        obs = s.observation(P)
+    final_n = float(steps - final_from)
+    final_errors = (sum_final / final_n).tolist()
+    spreads = [math.sqrt(max(sq / final_n - m * m, 0.0)) for sq, m in zip(sum_final_sq.tolist(), final_errors)]
+
+    def summarize(idx):
+        if not idx:
+            return {"episodes": 0, "mean_error": 0.0, "final_error": 0.0, "final_error_median": 0.0,
+                    "success_rate": 0.0, "settle_time_s": None, "settled_fraction": 0.0, "peak_tension": 0.0,
+                    "at_limit_fraction": 0.0, "final_spread": 0.0, "tension_change": 0.0,
+                    "terminated_fraction": 0.0}
+        m = float(len(idx))
+        finals = sorted(final_errors[i] for i in idx)
+        L = len(finals)
+        median = finals[L // 2] if L % 2 == 1 else 0.5 * (finals[L // 2 - 1] + finals[L // 2])
+        settle = []
+        for i in idx:
+            la = int(last_above[i])
+            if la < 0:
+                settle.append(0.0)
+            elif la + 1 < steps:
+                settle.append((la + 1) * P.dt)
+        return {
+            "episodes": len(idx),
+            "mean_error": seqsum(float(sum_error[i]) / steps for i in idx) / m,
+            "final_error": seqsum(finals) / m,
+            "final_error_median": median,
+            "success_rate": sum(1 for e in finals if e < thr) / m,
+            "settle_time_s": (seqsum(settle) / len(settle)) if settle else None,
+            "settled_fraction": len(settle) / m,
+            "peak_tension": max([0.0] + [float(peak[i]) for i in idx]),
+            "at_limit_fraction": float(sum(int(at_limit[i]) for i in idx)) / (m * steps),
+            "final_spread": seqsum(spreads[i] for i in idx) / m,
+            "tension_change": seqsum(float(sum_change[i]) for i in idx) / max(sum(int(changes[i]) for i in idx), 1),
+            "terminated_fraction": sum(1 for i in idx if ended[i]) / m,
+        }
+
+    report = {
+        "driver": "sb3-sac",
+        "backend": "sb3-peer numpy f64 (cspr cpu reference semantics)",
+        "steps": steps,
+        "dt": P.dt,
+        "success_threshold": thr,
+        "final_fraction": cfg["eval"]["final_fraction"],
+        "all": summarize(list(range(n))),
+        "holdable": summarize([i for i in range(n) if hold[i]]),
+        "unholdable_count": sum(1 for h in hold if not h),
+    }
+    if steps != full_steps:
+        report["shortened_from_steps"] = full_steps
+    episodes = {"final_error": final_errors, "mean_error": (sum_error / steps).tolist(),
+                "terminated": ended.tolist(), "holdable": hold}
+    return report, per_step, episodes
+
+
+def write_eval_outputs(out, report, per_step, episodes, starts, targets, extra):
+    os.makedirs(out, exist_ok=True)
+    a = report["all"]
+    report = dict(report)
+    report["summary_mm"] = {
+        "final_error_mean_mm": a["final_error"] * 1e3,
+        "final_error_median_mm": a["final_error_median"] * 1e3,
+        "mean_error_mm": a["mean_error"] * 1e3,
+        "success_fraction": a["success_rate"],
+        "holdable_final_error_mean_mm": report["holdable"]["final_error"] * 1e3,
+        "holdable_success_fraction": report["holdable"]["success_rate"],
+        "terminated_fraction": a["terminated_fraction"],
+    }
+    report.update(extra)
+    with open(os.path.join(out, "eval.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    dt = report["dt"]
+    with open(os.path.join(out, "eval_steps.csv"), "w") as f:
+        f.write("step,time,mean_error\n")
+        for k, e in enumerate(per_step):
+            f.write(f"{k + 1},{(k + 1) * dt:.6f},{e:.9f}\n")
+    with open(os.path.join(out, "eval_episodes.csv"), "w") as f:
+        f.write("pair,start_x,start_y,target_x,target_y,holdable,final_error,mean_error,terminated\n")
+        for i, (st, tg) in enumerate(zip(starts, targets)):
+            f.write(f"{i},{st[0]!r},{st[1]!r},{tg[0]!r},{tg[1]!r},{int(episodes['holdable'][i])},"
+                    f"{episodes['final_error'][i]:.9f},{episodes['mean_error'][i]:.9f},{int(episodes['terminated'][i])}\n")
+
+
+def format_report(r):
+    a, h = r["all"], r["holdable"]
+    return (f"{r['driver']} on {a['episodes']} pairs ({r['steps']} steps):\n"
+            f"  mean error over the episode  {a['mean_error'] * 1e3:8.3f} mm\n"
+            f"  final error mean (median)    {a['final_error'] * 1e3:8.3f} mm ({a['final_error_median'] * 1e3:.3f})\n"
+            f"  success (< {r['success_threshold'] * 1e3:.0f} mm)            {a['success_rate'] * 100:7.1f} %\n"
+            f"  holdable targets: {h['episodes']} (final {h['final_error'] * 1e3:.3f} mm, success "
+            f"{h['success_rate'] * 100:.1f} %); not holdable: {r['unholdable_count']}\n"
+            f"  terminated early: {a['terminated_fraction'] * 100:.1f} % of episodes\n")
+
+
+def sb3_act_fn(model):
+    import torch as th
+
+    actor = model.actor
+
+    def act(obs):
+        with th.no_grad():
+            a = actor(th.as_tensor(obs, dtype=th.float32, device=model.device), deterministic=True)
+        return a.cpu().numpy().astype(np.float32)
+
+    return act
+
+
+# --------------------------------------------------------------------------------------------
+# Training.
+# --------------------------------------------------------------------------------------------
+
+
+def lr_scale(cfg, env_steps):
+    tr = cfg["train"]
+    if tr["lr_schedule"] == "constant":
+        return 1.0
+    progress = min(max(env_steps / max(tr["total_env_steps"], 1), 0.0), 1.0)
+    return 1.0 - (1.0 - tr["lr_final_fraction"]) * progress
+
+
+def build_model(cfg, env, seed, device):
+    import torch as th
+    import stable_baselines3.sac.policies as sac_policies
+    from stable_baselines3 import SAC
+
+    sc, tr = cfg["sac"], cfg["train"]
+    sac_policies.LOG_STD_MIN = float(sc["log_std_min"])  # read at call time by SB3's Actor
+    sac_policies.LOG_STD_MAX = float(sc["log_std_max"])
+    betas = (float(sc["adam_beta1"]), float(sc["adam_beta2"]))
+    eps = float(sc["adam_eps"])
+
+    class CsprSAC(SAC):
+        def _setup_model(self):
+            super()._setup_model()
+            if getattr(self, "ent_coef_optimizer", None) is not None:
+                self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=float(sc["lr_alpha"]), betas=betas, eps=eps)
+
+        def _update_learning_rate(self, optimizers):
+            k = lr_scale(cfg, self.num_timesteps)
+            pairs = [(self.actor.optimizer, sc["lr_actor"]), (self.critic.optimizer, sc["lr_critic"])]
+            if getattr(self, "ent_coef_optimizer", None) is not None:
+                pairs.append((self.ent_coef_optimizer, sc["lr_alpha"]))
+            for opt, lr in pairs:
+                for g in opt.param_groups:
+                    g["lr"] = float(lr) * k
+            self.logger.record("train/learning_rate", float(sc["lr_actor"]) * k)
+
+        def train(self, gradient_steps, batch_size=64):
+            # cspr updates once env_steps >= learning_starts AND the buffer holds a batch.
+            if self.replay_buffer.size() < batch_size:
+                return
+            super().train(gradient_steps, batch_size)
+
+    act = {"relu": th.nn.ReLU, "tanh": th.nn.Tanh}[sc["activation"]]
+    ent_coef = f"auto_{float(sc['alpha_init'])}" if sc["auto_alpha"] else float(sc["alpha_init"])
+    target_entropy = float(sc["target_entropy"]) if sc.get("target_entropy") is not None else -2.0
+    model = CsprSAC(
+        "MlpPolicy", env,
+        learning_rate=float(sc["lr_actor"]),
+        buffer_size=int(tr["buffer_size"]),
+        learning_starts=int(tr["learning_starts"]),
+        batch_size=int(tr["batch_size"]),
+        tau=float(sc["tau"]),
+        gamma=float(sc["gamma"]),
+        train_freq=(1, "step"),
+        gradient_steps=1,
+        ent_coef=ent_coef,
+        target_update_interval=int(sc["target_update_interval"]),
+        target_entropy=target_entropy,
+        use_sde=False,
+        policy_kwargs=dict(net_arch=dict(pi=list(sc["actor_hidden"]), qf=list(sc["critic_hidden"])),
+                           activation_fn=act, n_critics=2,
+                           optimizer_kwargs=dict(betas=betas, eps=eps)),
+        seed=int(seed),
+        device=device,
+        verbose=0,
+    )
+    scale = float(sc["actor_out_init_scale"])
+    if scale != 1.0:
+        with th.no_grad():
+            for layer in (model.actor.mu, model.actor.log_std):
+                layer.weight.mul_(scale)
+                layer.bias.mul_(scale)
+    return model
+
+
+METRICS_COLS = ["env_steps", "updates", "wall_s", "env_steps_per_s", "updates_per_s", "reward_mean", "episode_return",
+                "train_error", "critic_loss", "actor_loss", "alpha", "ent_coef_loss", "eval_mean_error",
+                "eval_final_error", "eval_success", "eval_holdable_final_error", "eval_holdable_success",
+                "invalid_actions", "time_eval_s"]
+
+
+def fmt(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def train(args, cfg):
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    th.set_num_threads(args.threads)
+    try:
+        th.set_num_interop_threads(args.threads)
+    except RuntimeError:
+        pass
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "config.toml"), "w") as f:
+        f.write("# resolved by scripts/sb3-peer.py\n" + toml_dump(cfg))
+    seed = int(cfg["train"]["seed"])
+    total = int(cfg["train"]["total_env_steps"])
+    env = make_gym_env(cfg, seed)
+    model = build_model(cfg, env, seed, "cpu")
+    starts, targets = eval_pairs(cfg)
+    tr = cfg["train"]
+    log_interval = int(tr["log_interval"]) or total
+    eval_interval = int(args.eval_interval if args.eval_interval is not None else tr["eval_interval"])
+
+    class Log(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.t0 = time.perf_counter()
+            self.iv = dict(reward=0.0, error=0.0, steps=0, ret=0.0, eps=0, invalid=0)
+            self.ep = dict(ret=0.0, err=0.0, n=0)
+            self.pending = []  # rows waiting for the update of their step
+            self.next_log = log_interval
+            self.next_eval = eval_interval if eval_interval > 0 else None
+            self.last_log = (0.0, 0, 0)
+            self.last_eval = None
+            self.eval_time = 0.0
+            self.eval_cpu = 0.0
+            self.mf = open(os.path.join(out, "metrics.csv"), "w")
+            self.mf.write(",".join(METRICS_COLS) + "\n")
+            self.ef = open(os.path.join(out, "episodes.csv"), "w")
+            self.ef.write("episode,env_steps,length,return,reward_mean,train_error,terminated,start_x,start_y,target_x,target_y\n")
+            self.vf = open(os.path.join(out, "evals.csv"), "w")
+            self.vf.write("env_steps,updates,wall_s,mean_error,final_error,final_error_median,success,"
+                          "holdable_final_error,holdable_success,terminated_fraction,eval_s\n")
+            self.first = None
+
+        def _on_step(self):
+            info = self.locals["infos"][0]
+            r = float(self.locals["rewards"][0])  # float32 from the VecEnv, as cspr's
+            e = float(info["error"])
+            done = bool(self.locals["dones"][0])
+            self.iv["reward"] += r
+            self.iv["error"] += e
+            self.iv["steps"] += 1
+            self.iv["invalid"] += int(info.get("invalid_action", False))
+            self.ep["ret"] += r
+            self.ep["err"] += e
+            self.ep["n"] += 1
+            n = self.num_timesteps
+            if self.first is None:
+                self.first = (env.start, env.target)
+            if done:
+                term = not info.get("TimeLimit.truncated", False)
+                self.iv["ret"] += self.ep["ret"]
+                self.iv["eps"] += 1
+                # the env has reset already: its episode counter is one ahead of the finished episode
+                st, tg = sample_pair(seed, 0, env.episode - 1, env.P)
+                self.ef.write(f"{env.episode - 1},{n},{self.ep['n']},{self.ep['ret']!r},{self.ep['ret'] / self.ep['n']!r},"
+                              f"{self.ep['err'] / self.ep['n']!r},{int(term)},{st[0]!r},{st[1]!r},{tg[0]!r},{tg[1]!r}\n")
+                self.ef.flush()
+                self.ep = dict(ret=0.0, err=0.0, n=0)
+            if self.next_eval is not None and n >= self.next_eval and n < total:
+                while self.next_eval <= n:
+                    self.next_eval += eval_interval
+                self.pending.append(("eval", n))
+            if n >= self.next_log or n >= total:
+                while self.next_log <= n:
+                    self.next_log += log_interval
+                self.pending.append(("log", n, dict(self.iv)))
+                self.iv = dict(reward=0.0, error=0.0, steps=0, ret=0.0, eps=0, invalid=0)
+            return True
+
+        def _on_rollout_start(self):
+            self.flush()
+
+        def _on_training_end(self):
+            self.flush()
+
+        def flush(self):
+            # Called after the update of the step that queued them (as cspr logs after `iterate`).
+            for item in self.pending:
+                if item[0] == "eval":
+                    self.run_eval(item[1])
+                else:
+                    self.write_row(item[1], item[2])
+            self.pending = []
+
+        def run_eval(self, n):
+            t = time.perf_counter()
+            c = time.process_time()
+            rep, _, _ = evaluate(cfg, sb3_act_fn(self.model), starts, targets, args.eval_steps)
+            dt = time.perf_counter() - t
+            self.eval_time += dt
+            self.eval_cpu += time.process_time() - c
+            a, h = rep["all"], rep["holdable"]
+            self.last_eval = (a["mean_error"], a["final_error"], a["success_rate"], h["final_error"], h["success_rate"])
+            self.vf.write(",".join(fmt(v) for v in [n, self.model._n_updates, time.perf_counter() - self.t0, a["mean_error"],
+                                                    a["final_error"], a["final_error_median"], a["success_rate"],
+                                                    h["final_error"], h["success_rate"], a["terminated_fraction"], dt]) + "\n")
+            self.vf.flush()
+            print(f"[sb3-peer] eval at {n}: final error {a['final_error'] * 1e3:.2f} mm "
+                  f"(median {a['final_error_median'] * 1e3:.2f}), success {a['success_rate'] * 100:.0f}%", flush=True)
+
+        def write_row(self, n, iv):
+            wall = time.perf_counter() - self.t0
+            upd = int(self.model._n_updates)
+            w0, s0, u0 = self.last_log
+            dt = max(wall - w0, 1e-9)
+            vals = self.model.logger.name_to_value
+            le = self.last_eval
+            row = {
+                "env_steps": n, "updates": upd, "wall_s": wall, "env_steps_per_s": (n - s0) / dt,
+                "updates_per_s": (upd - u0) / dt, "reward_mean": iv["reward"] / max(iv["steps"], 1),
+                "episode_return": iv["ret"] / iv["eps"] if iv["eps"] else None,
+                "train_error": iv["error"] / max(iv["steps"], 1),
+                "critic_loss": vals.get("train/critic_loss"), "actor_loss": vals.get("train/actor_loss"),
+                "alpha": vals.get("train/ent_coef"), "ent_coef_loss": vals.get("train/ent_coef_loss"),
+                "eval_mean_error": le[0] if le else None, "eval_final_error": le[1] if le else None,
+                "eval_success": le[2] if le else None, "eval_holdable_final_error": le[3] if le else None,
+                "eval_holdable_success": le[4] if le else None, "invalid_actions": iv["invalid"],
+                "time_eval_s": self.eval_time,
+            }
+            row = {k: (float(v) if isinstance(v, (np.floating,)) else v) for k, v in row.items()}
+            self.mf.write(",".join(fmt(row[c]) for c in METRICS_COLS) + "\n")
+            self.mf.flush()
+            self.last_log = (wall, n, upd)
+            print(f"[sb3-peer] {n}/{total} steps, {upd} updates, reward {row['reward_mean']:.4f}, "
+                  f"{row['updates_per_s']:.1f} upd/s, {wall:.0f} s", flush=True)
+
+    cb = Log()
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    model.learn(total_timesteps=total, callback=cb, log_interval=None, progress_bar=False)
+    train_wall = time.perf_counter() - t0
+    train_cpu = time.process_time() - c0
+    model.save(os.path.join(out, "model.zip"))
+    exp0 = sample_pair(seed, 0, 0, env.P)
+    if cb.first is not None and (tuple(cb.first[0]), tuple(cb.first[1])) != (tuple(exp0[0]), tuple(exp0[1])):
+        print("[sb3-peer] warning: the first training episode is not cspr's episode 0 of this seed", file=sys.stderr)
+    t = time.perf_counter()
+    rep, per_step, eps = evaluate(cfg, sb3_act_fn(model), starts, targets, args.eval_steps)
+    ev_wall = time.perf_counter() - t
+    cb.last_eval = (rep["all"]["mean_error"], rep["all"]["final_error"], rep["all"]["success_rate"],
+                    rep["holdable"]["final_error"], rep["holdable"]["success_rate"])
+    cb.vf.write(",".join(fmt(v) for v in [total, model._n_updates, time.perf_counter() - cb.t0, rep["all"]["mean_error"],
+                                          rep["all"]["final_error"], rep["all"]["final_error_median"],
+                                          rep["all"]["success_rate"], rep["holdable"]["final_error"],
+                                          rep["holdable"]["success_rate"], rep["all"]["terminated_fraction"], ev_wall]) + "\n")
+    for fh in (cb.mf, cb.ef, cb.vf):
+        fh.close()
+    import stable_baselines3
+    updates = int(model._n_updates)
+    update_wall = train_wall - cb.eval_time
+    extra = {
+        "env_steps": total, "updates": updates, "seed": seed,
+        "train_wall_s": train_wall, "train_wall_without_evals_s": update_wall,
+        "periodic_eval_s": cb.eval_time, "final_eval_wall_s": ev_wall, "wall_s": train_wall + ev_wall,
+        "updates_per_s": updates / update_wall if update_wall > 0 else None,
+        "train_cpu_s": train_cpu, "periodic_eval_cpu_s": cb.eval_cpu,
+        "updates_per_cpu_s": updates / (train_cpu - cb.eval_cpu) if train_cpu > cb.eval_cpu else None,
+        "threads": args.threads, "pairs": "cspr eval set: eval.episodes pairs from eval.seed (rng.rs)",
+        "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": th.__version__,
+                     "numpy": np.__version__, "python": sys.version.split()[0]},
+        "config": os.path.abspath(args.config),
+    }
+    write_eval_outputs(out, rep, per_step, eps, starts, targets, extra)
+    print(format_report(rep), end="")
+    upc = extra["updates_per_cpu_s"]
+    print(f"[sb3-peer] {total} env steps, {updates} updates in {train_wall:.1f} s wall, {train_cpu:.1f} s CPU "
+          f"({extra['updates_per_s']:.1f} updates/s wall, {upc if upc is None else round(upc, 1)} per CPU second, "
+          f"evaluations excluded); final eval {ev_wall:.1f} s; wrote {out}")
+
+
+def eval_only(args, cfg):
+    import torch as th
+    from stable_baselines3 import SAC
+
+    th.set_num_threads(args.threads)
+    model = SAC.load(args.eval_only, device="cpu")
+    starts, targets = eval_pairs(cfg)
+    t = time.perf_counter()
+    rep, per_step, eps = evaluate(cfg, sb3_act_fn(model), starts, targets, args.eval_steps)
+    ev = time.perf_counter() - t
+    write_eval_outputs(args.out, rep, per_step, eps, starts, targets,
+                       {"model": os.path.abspath(args.eval_only), "final_eval_wall_s": ev,
+                        "config": os.path.abspath(args.config)})
+    print(format_report(rep), end="")
+    print(f"[sb3-peer] evaluation {ev:.1f} s; wrote {args.out}")
+
+
+# --------------------------------------------------------------------------------------------
+# Cross-checks against cspr itself.
+# --------------------------------------------------------------------------------------------
+
+
+def read_safetensors(path):
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n))
+        data = f.read()
+    out = {}
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        assert v["dtype"] == "F32", (k, v["dtype"])
+        a, b = v["data_offsets"]
+        out[k] = np.frombuffer(data[a:b], dtype="<f4").reshape(v["shape"])
+    return out, header.get("__metadata__", {})
+
+
+def cspr_policy_act_fn(path):
+    """A cspr policy.safetensors (src/sac/export.rs) as a float32 numpy MLP: tanh(mean)."""
+    w, meta = read_safetensors(path)
+    act = meta.get("cspr.actor.activation", "relu")
+    f = (lambda x: np.maximum(x, 0)) if act == "relu" else np.tanh
+    layers = []
+    i = 0
+    while f"actor.fc{i}.weight" in w:
+        layers.append((w[f"actor.fc{i}.weight"], w[f"actor.fc{i}.bias"]))
+        i += 1
+    wm, bm = w["actor.mean.weight"], w["actor.mean.bias"]
+
+    def fn(obs):
+        h = obs.astype(np.float32)
+        for W, b in layers:
+            h = f(h @ W.T + b).astype(np.float32)
+        return np.tanh(h @ wm.T + bm).astype(np.float32)
+
+    return fn
+
+
+def parity_check(args, cfg):
+    """Our dynamics vs `cspr rollout --backend cpu` on open-loop actions, and our eval pairs vs
+    `cspr eval --pairs` (PD controller: the same numbers iff the pairs are the same)."""
+    cspr = args.parity_check
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    starts, targets = eval_pairs(cfg)
+    rng = np.random.default_rng(0)
+    steps = args.parity_steps
+    cases = []
+    smooth = np.stack([np.sin(np.arange(steps) * 0.013 + 0.4), np.cos(np.arange(steps) * 0.021)], 1) * 0.6 - 0.05
+    cases.append(("rk4-random", [], starts[0], targets[0], rng.uniform(-1, 1, (steps, 2))))
+    cases.append(("rk4-smooth", [], starts[1], targets[1], smooth))
+    cases.append(("euler-random", ['task.integrator="euler"'], starts[2], targets[2], rng.uniform(-1, 1, (steps, 2))))
+    cases.append(("r3-rate-distance", ['task.reward="r3"', "task.k_rate=0.01", "task.k_distance=0.5"], starts[3], targets[3],
+                  rng.uniform(-1, 1, (steps, 2))))
+    cases.append(("r2-relative-obs", ['task.reward="r2"', 'task.observation="relative"', "task.obs_error_scale=3.0"],
+                  starts[5], targets[5], rng.uniform(-1, 1, (steps, 2))))
+    cases.append(("free-fall (zero tension)", [], starts[4], targets[4], np.full((steps, 2), -1.0)))
+    cases.append(("walls", ['task.workspace="walls"'], starts[6], targets[6], np.full((steps, 2), -1.0)))
+    cases.append(("one-cable", [], starts[7], targets[7], np.tile([1.0, -1.0], (steps, 1))))
+    report = {"steps": steps, "cases": []}
+    worst = 0.0
+    all_exact = True
+    cols = ["x", "y", "vx", "vy", "ax", "ay", "t1", "t2", "error", "reward"]
+    for name, sets, st, tg, acts in cases:
+        acts = np.asarray(acts, dtype=np.float32)
+        c = load_config(args.config, list(args.set) + sets)
+        P = Params(c, episode_steps=steps + 1)
+        apath = os.path.join(out, "actions.csv")
+        with open(apath, "w") as f:
+            f.write("a1,a2\n")
+            for a in acts:
+                f.write(f"{float(a[0])!r},{float(a[1])!r}\n")
+        rpath = os.path.join(out, f"rollout-{len(report['cases'])}.csv")
+        cmd = [cspr, "rollout", "--config", args.config, "--backend", "cpu", "--start", f"{st[0]!r},{st[1]!r}",
+               "--target", f"{tg[0]!r},{tg[1]!r}", "--steps", str(steps), "--actions", apath, "--out", rpath]
+        for s_ in list(args.set) + sets:
+            cmd += ["--set", s_]
+        subprocess.run(cmd, check=True)
+        with open(rpath) as f:
+            rows = [ln.strip().split(",") for ln in f.readlines()[1:] if ln.strip()]
+        # ours
+        s = Batch(1)
+        s.place(0, st, tg, P)
+        ours = []
+        for k in range(steps):
+            t0, t1, _ = tensions_from_actions(acts[k:k + 1], P)
+            r, e, term, trunc = advance(s, t0, t1, P)
+            o = s.observation(P)[0].astype(np.float64)
+            if P.observation == "paper":
+                p = (o[0], o[1])
+                a = (o[4], o[5])
+            else:  # decode_observation
+                g = max(math.sqrt(P.gx * P.gx + P.gy * P.gy), 1e-12)
+                p = (o[6] - o[0] / P.obs_error_scale, o[7] - o[1] / P.obs_error_scale)
+                a = (o[4] * g, o[5] * g)
+            ours.append(dict(f64=(s.px[0], s.py[0], s.vx[0], s.vy[0]),
+                             vals=[p[0], p[1], o[2], o[3], a[0], a[1], float(np.float32(t0[0])), float(np.float32(t1[0])),
+                                   float(np.float32(e[0])), float(np.float32(r[0]))], done=bool(term[0] or trunc[0])))
+            if term[0] or trunc[0]:
+                break
+        n = min(len(rows), len(ours))
+        max_dev = {c_: 0.0 for c_ in cols}
+        max_pos_f64 = 0.0
+        mismatched = 0
+        for k in range(n):
+            row = rows[k]
+            theirs = [float(x) for x in row[2:12]]
+            fmts = [".9f"] * 6 + [".6f", ".6f", ".9f", ".9f"]
+            mine_str = [format(v, fm) for v, fm in zip(ours[k]["vals"], fmts)]
+            if mine_str != row[2:12]:
+                mismatched += 1
+            for j, c_ in enumerate(cols):
+                max_dev[c_] = max(max_dev[c_], abs(ours[k]["vals"][j] - theirs[j]))
+            f = ours[k]["f64"]
+            max_pos_f64 = max(max_pos_f64, abs(f[0] - theirs[0]), abs(f[1] - theirs[1]))
+        exact = mismatched == 0 and len(rows) == len(ours)
+        all_exact &= exact
+        if P.observation == "paper":
+            worst = max(worst, max_dev["x"], max_dev["y"])
+        case = {"case": name, "sets": sets, "start": st, "target": tg, "cspr_rows": len(rows), "our_rows": len(ours),
+                "ended_early": len(ours) < steps, "rows_not_identical_as_printed": mismatched,
+                "max_abs_dev_printed": max_dev, "max_abs_dev_our_f64_position_vs_cspr_printed_m": max_pos_f64}
+        report["cases"].append(case)
+        print(f"[parity] {name:28s} rows {len(rows)}/{len(ours)}  identical-as-printed {n - mismatched}/{n}  "
+              f"max |dx|,|dy| {max(max_dev['x'], max_dev['y']):.3e} m (printed f32), our f64 vs printed {max_pos_f64:.3e} m",
+              flush=True)
+    report["all_identical"] = bool(all_exact)
+    report["max_position_dev_m"] = worst
+    # pairs: cspr eval of the PD controller on its seeded set vs on our pairs
+    ppath = os.path.join(out, "pairs.csv")
+    with open(ppath, "w") as f:
+        f.write("start_x,start_y,target_x,target_y\n")
+        for st, tg in zip(starts, targets):
+            f.write(f"{st[0]!r},{st[1]!r},{tg[0]!r},{tg[1]!r}\n")
+    base = [cspr, "eval", "--config", args.config, "--controller", "pd", "--backend", "cpu", "--json"]
+    for s_ in args.set:
+        base += ["--set", s_]
+    seeded = subprocess.run(base, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+    given = subprocess.run(base + ["--pairs", ppath], check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+    js, jg = json.loads(seeded), json.loads(given)
+    same = js["all"] == jg["all"] and js["holdable"] == jg["holdable"]
+    report["pairs_identical_pd_eval"] = same
+    report["pd_eval_seeded"] = js["all"]
+    print(f"[parity] eval pairs: cspr PD eval on its seeded set vs on our {len(starts)} pairs: "
+          f"{'identical' if same else 'DIFFERENT'} (final error {js['all']['final_error'] * 1e3:.4f} mm vs "
+          f"{jg['all']['final_error'] * 1e3:.4f} mm)")
+    report["train_stream"] = train_stream_check(args, cspr, out)
+    # the same with a small free box, so that episodes also end by termination
+    report["train_stream_terminating"] = train_stream_check(
+        args, cspr, out, extra=['task.workspace="free"', "task.free_box={ x = [0.05, 0.9], y = [-0.25, 0.25] }"])
+    with open(os.path.join(out, "parity.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    st_ok = all(r_["final_state_bitwise_equal"] and not any(r_["row_mismatches_f32"].values())
+                for r_ in (report["train_stream"], report["train_stream_terminating"]))
+    print(f"[parity] rollouts identical as cspr prints them (f32, 9 decimals): {all_exact} (max |dx|,|dy| {worst:.1e} m, "
+          f"the printing resolution); training streams bitwise identical in f64: {st_ok}; wrote {out}/parity.json")
+
+
+def read_safetensors_any(path):
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n))
+        data = f.read()
+    dt = {"F32": "<f4", "F64": "<f8", "U32": "<u4", "U64": "<u8", "U8": "u1"}
+    return {k: np.frombuffer(data[v["data_offsets"][0]:v["data_offsets"][1]], dtype=dt[v["dtype"]]).reshape(v["shape"])
+            for k, v in header.items() if k != "__metadata__"}
+
+
+def train_stream_check(args, cspr, out, seed=7, steps=600, episode_steps=250, extra=()):
+    """The SB3 training env vs cspr's own training stream, in f64: a `cspr train` of `steps` env
+    steps with no update (learning_starts above them: uniform random actions), short training
+    episodes (train.episode_steps, so truncations and auto-resets happen), checkpointed at the end.
+    Its replay buffer holds every (obs, action, reward, next_obs, terminated) and its env snapshot the
+    exact f64 state; our gymnasium env, fed the same actions, must reproduce all of them."""
+    import shutil
+
+    d = os.path.join(out, "cspr-train-stream")
+    shutil.rmtree(d, ignore_errors=True)
+    sets = list(args.set) + list(extra) + [f"train.total_env_steps={steps}", f"train.learning_starts={steps + 1000}", "eval.episodes=1",
+                             "train.eval_interval=0", "train.checkpoint_interval=0", f"train.episode_steps={episode_steps}",
+                             "train.num_envs=1"]
+    cmd = [cspr, "train", "--config", args.config, "--seed", str(seed), "--threads", "1", "--out", d]
+    for s_ in sets:
+        cmd += ["--set", s_]
+    subprocess.run(cmd, check=True, capture_output=True)
+    ck = os.path.join(d, f"ckpt-{steps:012d}")
+    rb = read_safetensors_any(os.path.join(ck, "replay.safetensors"))
+    es = read_safetensors_any(os.path.join(ck, "env.safetensors"))
+    cfg = load_config(args.config, sets + [f"train.seed={seed}"])
+    env = make_gym_env(cfg, seed)
+    obs, _ = env.reset()
+    mism = {"obs": 0, "reward": 0, "next_obs": 0, "terminated": 0}
+    ends = {"terminated": 0, "truncated": 0}
+    ret = 0.0
+    n = int(rb["pos_len"][1])
+    for k in range(n):
+        a = rb["action"][k]
+        mism["obs"] += int(not np.array_equal(obs, rb["obs"][k]))
+        nobs, r, term, trunc, _ = env.step(a)
+        mism["reward"] += int(np.float32(r) != rb["reward"][k][0])
+        mism["next_obs"] += int(not np.array_equal(nobs, rb["next_obs"][k]))
+        mism["terminated"] += int(float(term) != float(rb["terminated"][k][0]))
+        ret += float(np.float32(r))
+        if term or trunc:
+            ends["terminated" if term else "truncated"] += 1
+            obs, _ = env.reset()
+            ret = 0.0
+        else:
+            obs = nobs
+    s = env.s
+    ours = np.array([s.px[0], s.py[0], s.vx[0], s.vy[0], s.ax[0], s.ay[0], s.tx[0], s.ty[0]])
+    theirs = es["state"][0].astype(np.float64)
+    res = {
+        "steps": n, "seed": seed, "sets": list(extra), "train_episode_steps": episode_steps, "episode_ends": ends,
+        "row_mismatches_f32": mism,
+        "final_state_bitwise_equal": bool(np.array_equal(ours, theirs)),
+        "final_state_max_abs_dev": float(np.max(np.abs(ours - theirs))),
+        "episode_counter_equal": int(es["episode"][0]) == env.episode,
+        "step_counter_equal": int(es["step"][0]) == int(s.step[0]),
+        "episode_return_equal": float(es["episode_return"][0]) == ret,
+        "final_obs_equal": bool(np.array_equal(obs, es["obs"][0])),
+    }
+    print(f"[parity] training stream ({n} random-action steps, seed {seed}, {ends['truncated']} truncations, "
+          f"{ends['terminated']} terminations): row mismatches {mism}; final f64 state bitwise equal: "
+          f"{res['final_state_bitwise_equal']} (max dev {res['final_state_max_abs_dev']:.3e}); counters, return, obs equal: "
+          f"{res['episode_counter_equal'] and res['step_counter_equal'] and res['episode_return_equal'] and res['final_obs_equal']}",
+          flush=True)
+    return res
+
+
+def eval_cspr_policy(args, cfg):
+    starts, targets = eval_pairs(cfg)
+    t = time.perf_counter()
+    rep, per_step, eps = evaluate(cfg, cspr_policy_act_fn(args.eval_cspr_policy), starts, targets, args.eval_steps)
+    rep["driver"] = "cspr policy (numpy f32 MLP) in the sb3-peer evaluator"
+    write_eval_outputs(args.out, rep, per_step, eps, starts, targets,
+                       {"policy": os.path.abspath(args.eval_cspr_policy), "final_eval_wall_s": time.perf_counter() - t})
+    print(format_report(rep), end="")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True, help="a cspr TOML config (configs/paper-*.toml)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field (repeatable)")
+    ap.add_argument("--seed", type=int, help="train.seed (default: the config's)")
+    ap.add_argument("--steps", type=int, help="train.total_env_steps (default: the config's)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--eval-interval", type=int, help="env steps between evaluations (default train.eval_interval; 0: only at the end)")
+    ap.add_argument("--eval-steps", type=int, help="shorten evaluation episodes to this many steps (default: the full task.episode_steps)")
+    ap.add_argument("--eval-only", metavar="MODEL", help="evaluate a saved SB3 model (model.zip) and exit")
+    ap.add_argument("--eval-cspr-policy", metavar="SAFETENSORS", help="evaluate a cspr policy.safetensors with this evaluator")
+    ap.add_argument("--parity-check", metavar="CSPR", help="compare the dynamics and pairs with the cspr binary CSPR")
+    ap.add_argument("--parity-steps", type=int, default=400)
+    args = ap.parse_args()
+    sets = list(args.set)
+    if args.seed is not None:
+        sets.append(f"train.seed={args.seed}")
+    if args.steps is not None:
+        sets.append(f"train.total_env_steps={args.steps}")
+    cfg = load_config(args.config, sets)
+    if args.parity_check:
+        check_supported(cfg, training=False)
+        parity_check(args, cfg)
+    elif args.eval_cspr_policy:
+        check_supported(cfg, training=False)
+        eval_cspr_policy(args, cfg)
+    elif args.eval_only:
+        check_supported(cfg, training=False)
+        eval_only(args, cfg)
+    else:
+        check_supported(cfg, training=True)
+        train(args, cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1018,7 +1018,11 @@ def eval_only(args, cfg):
 # --------------------------------------------------------------------------------------------
 
 
+SAFETENSORS_DTYPES = {"F32": "<f4", "F64": "<f8", "U32": "<u4", "U64": "<u8", "U8": "u1"}
+
+
 def read_safetensors(path):
+    """The tensors of a safetensors file (cspr's policies, checkpoints) and its metadata."""
     with open(path, "rb") as f:
         n = int.from_bytes(f.read(8), "little")
         header = json.loads(f.read(n))
@@ -1027,15 +1031,16 @@ def read_safetensors(path):
     for k, v in header.items():
         if k == "__metadata__":
             continue
-        assert v["dtype"] == "F32", (k, v["dtype"])
         a, b = v["data_offsets"]
-        out[k] = np.frombuffer(data[a:b], dtype="<f4").reshape(v["shape"])
+        out[k] = np.frombuffer(data[a:b], dtype=SAFETENSORS_DTYPES[v["dtype"]]).reshape(v["shape"])
     return out, header.get("__metadata__", {})
 
 
 def cspr_policy_act_fn(path):
     """A cspr policy.safetensors (src/sac/export.rs) as a float32 numpy MLP: tanh(mean)."""
     w, meta = read_safetensors(path)
+    for k, a in w.items():
+        assert a.dtype == np.float32, (k, a.dtype)
     act = meta.get("cspr.actor.activation", "relu")
     f = (lambda x: np.maximum(x, 0)) if act == "relu" else np.tanh
     layers = []
@@ -1174,16 +1179,6 @@ def parity_check(args, cfg):
           f"the printing resolution); training streams bitwise identical in f64: {st_ok}; wrote {out}/parity.json")
 
 
-def read_safetensors_any(path):
-    with open(path, "rb") as f:
-        n = int.from_bytes(f.read(8), "little")
-        header = json.loads(f.read(n))
-        data = f.read()
-    dt = {"F32": "<f4", "F64": "<f8", "U32": "<u4", "U64": "<u8", "U8": "u1"}
-    return {k: np.frombuffer(data[v["data_offsets"][0]:v["data_offsets"][1]], dtype=dt[v["dtype"]]).reshape(v["shape"])
-            for k, v in header.items() if k != "__metadata__"}
-
-
 def train_stream_check(args, cspr, out, seed=7, steps=600, episode_steps=250, extra=()):
     """The SB3 training env vs cspr's own training stream, in f64: a `cspr train` of `steps` env
     steps with no update (learning_starts above them: uniform random actions), short training
@@ -1202,8 +1197,8 @@ def train_stream_check(args, cspr, out, seed=7, steps=600, episode_steps=250, ex
         cmd += ["--set", s_]
     subprocess.run(cmd, check=True, capture_output=True)
     ck = os.path.join(d, f"ckpt-{steps:012d}")
-    rb = read_safetensors_any(os.path.join(ck, "replay.safetensors"))
-    es = read_safetensors_any(os.path.join(ck, "env.safetensors"))
+    rb, _ = read_safetensors(os.path.join(ck, "replay.safetensors"))
+    es, _ = read_safetensors(os.path.join(ck, "env.safetensors"))
     cfg = load_config(args.config, sets + [f"train.seed={seed}"])
     env = make_gym_env(cfg, seed)
     obs, _ = env.reset()

@@ -146,7 +146,7 @@ DEFAULTS = {
              "observation": "paper", "action": "absolute", "residual_scale": 1.0, "residual_fade": 0.0,
              "obs_error_scale": 1.0},
     "sac": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "activation": "relu",
-            "log_std_min": -20.0, "log_std_max": 2.0, "gamma": 0.99, "tau": 0.005, "lr_actor": 1e-4,
+            "log_std_min": -20.0, "log_std_max": 2.0, "gamma": 0.99, "n_step": 1, "tau": 0.005, "lr_actor": 1e-4,
             "lr_critic": 1e-4, "lr_alpha": 1e-4, "adam_beta1": 0.9, "adam_beta2": 0.999, "adam_eps": 1e-8,
             "auto_alpha": True, "alpha_init": 1.0, "target_entropy": None, "target_update_interval": 1,
             "cpu_chunk_rows": 512, "generic_kernels": False, "matmul": "f32", "actor_out_init_scale": 1.0,
@@ -768,6 +768,8 @@ def build_model(cfg, env, seed, device):
                 return
             super().train(gradient_steps, batch_size)
 
+    if int(sc["n_step"]) != 1:
+        sys.exit(f"sac.n_step = {sc['n_step']}: this peer trains SB3's one-step SAC only")
     act = {"relu": th.nn.ReLU, "tanh": th.nn.Tanh}[sc["activation"]]
     ent_coef = f"auto_{float(sc['alpha_init'])}" if sc["auto_alpha"] else float(sc["alpha_init"])
     target_entropy = float(sc["target_entropy"]) if sc.get("target_entropy") is not None else -2.0

@@ -79,13 +79,23 @@ fn train_cmd(out: &Path, sets: &[&str]) -> Command {
 
 #[test]
 fn sigkill_then_resume_matches_an_uninterrupted_run() {
-    let root = tmpdir("resume");
+    sigkill_then_resume(tmpdir("resume"), RESUME_SETS);
+}
+
+/// With n-step returns the transitions held back at the kill are in the checkpoint.
+#[test]
+fn sigkill_then_resume_with_n_step_returns_matches_an_uninterrupted_run() {
+    let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["sac.n_step=3"]).collect();
+    sigkill_then_resume(tmpdir("resume-nstep"), &sets);
+}
+
+fn sigkill_then_resume(root: PathBuf, sets: &[&str]) {
     let a = root.join("a");
     let b = root.join("b");
-    let out = train_cmd(&a, RESUME_SETS).output().unwrap();
+    let out = train_cmd(&a, sets).output().unwrap();
     assert!(out.status.success(), "reference run failed: {}", String::from_utf8_lossy(&out.stderr));
 
-    let mut child = train_cmd(&b, RESUME_SETS).spawn().unwrap();
+    let mut child = train_cmd(&b, sets).spawn().unwrap();
     let t0 = Instant::now();
     // Kill as soon as the second checkpoint exists, so the run is cut mid-way.
     loop {

@@ -164,6 +164,9 @@ impl Config {
         if self.sac.critic_hidden.is_empty() || self.sac.critic_hidden.contains(&0) {
             return Err("`sac.critic_hidden` needs at least one layer, each of width >= 1".into());
         }
+        if !(1..=1000).contains(&self.sac.n_step) {
+            return Err(format!("`sac.n_step` must be in 1..=1000, got {}", self.sac.n_step));
+        }
         if self.sac.target_update_interval == 0 {
             return Err("`sac.target_update_interval` must be at least 1".into());
         }

@@ -428,6 +428,9 @@ pub struct SacConfig {
     pub log_std_max: f64,
     /// Discount factor.
     pub gamma: f64,
+    /// Steps of reward summed before each bootstrap (n-step returns; 1: the one-step target of
+    /// stable-baselines). The bootstrap is then discounted by gamma^n.
+    pub n_step: usize,
     /// Polyak coefficient of the target critics.
     pub tau: f64,
     /// Adam learning rate of the actor (Table 1: 1e-4).
@@ -469,6 +472,13 @@ pub struct SacConfig {
     pub actor_delay_updates: u64,
 }
 
+impl SacConfig {
+    /// The discount of the critics' bootstrap: gamma^n_step.
+    pub fn bootstrap_discount(&self) -> f64 {
+        self.gamma.powi(self.n_step as i32)
+    }
+}
+
 impl Default for SacConfig {
     fn default() -> Self {
         Self {
@@ -478,6 +488,7 @@ impl Default for SacConfig {
             log_std_min: -20.0,
             log_std_max: 2.0,
             gamma: 0.99,
+            n_step: 1,
             tau: 0.005,
             lr_actor: 1e-4,
             lr_critic: 1e-4,

@@ -329,7 +329,7 @@ impl Learner {
         };
 
         // Critics: the target and the loss of each part's rows in one pass.
-        let c = losses::critic_step_split(&self.actor, &self.critic_target, &self.critic, batch, &eps_next, alpha, cfg.gamma, &split)?;
+        let c = losses::critic_step_split(&self.actor, &self.critic_target, &self.critic, batch, &eps_next, alpha, cfg.bootstrap_discount(), &split)?;
         ensure!(c.loss.is_finite(), "critic loss is {} (update {})", c.loss, self.updates);
         let c_grads = c.grads.flat();
         ensure_finite(&c_grads, "the critic gradients", self.kernels)?;

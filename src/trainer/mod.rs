@@ -16,7 +16,7 @@ use crate::env::{self, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
 use crate::eval::{self, Driver, EvalReport, EvalSet};
 use crate::io::write_atomic;
 use crate::metrics::{MetricsLog, MetricsRow};
-use crate::replay::ReplayBuffer;
+use crate::replay::{NStepWindow, ReplayBuffer};
 use crate::sac::{Actor, Learner};
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -95,6 +95,8 @@ pub struct Trainer {
     ep_returns: Vec<f64>,
     rng: ChaCha8Rng,
     st: TrainerState,
+    /// Transitions held back for n-step returns (`sac.n_step`).
+    nstep: NStepWindow,
     metrics: Option<MetricsLog>,
 }
 
@@ -161,7 +163,7 @@ impl Trainer {
         } else {
             None
         };
-        let (st, mut learner, replay, obs, ep_returns) = match &state {
+        let (mut st, mut learner, replay, obs, ep_returns) = match &state {
             RunState::Fresh => {
                 let obs = env.reset(seed)?;
                 let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
@@ -188,7 +190,9 @@ impl Trainer {
             }
         };
         learner.set_threads(learner_threads(cfg.train.threads))?;
+        let nstep = st.take_nstep(&cfg)?;
         Ok(Self {
+            nstep,
             rng: st.rng()?,
             cfg,
             dir: dir.to_path_buf(),
@@ -253,14 +257,16 @@ impl Trainer {
         // The bootstrap target needs the real last observation of an episode that just ended,
         // not the auto-reset one; and only terminations (never truncations) stop the bootstrap.
         let mut next_obs = out.obs.clone();
-        let mut terminated = vec![0.0f32; n];
+        let mut terminated = vec![false; n];
+        let mut done = vec![false; n];
         for i in 0..n {
             self.ep_returns[i] += out.reward[i] as f64;
             self.st.interval.reward_sum += out.reward[i] as f64;
             self.st.interval.error_sum += out.error[i] as f64;
             if out.done(i) {
                 next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
-                terminated[i] = if out.flags[i] & FLAG_TERMINATED != 0 { 1.0 } else { 0.0 };
+                terminated[i] = out.flags[i] & FLAG_TERMINATED != 0;
+                done[i] = true;
                 self.st.interval.return_sum += self.ep_returns[i];
                 self.st.interval.episodes += 1;
                 self.ep_returns[i] = 0.0;
@@ -269,7 +275,8 @@ impl Trainer {
         self.st.interval.invalid += out.invalid_actions() as u64;
         self.st.interval.steps += n as u64;
         let new_obs = out.obs.clone();
-        self.replay.push_batch(&self.obs, &actions, &out.reward, &next_obs, &terminated)?;
+        let rows = self.nstep.step(&self.obs, &actions, &out.reward, &next_obs, &terminated, &done)?;
+        self.replay.push_batch(&rows.obs, &rows.action, &rows.reward, &rows.next_obs, &rows.terminated)?;
         self.obs = new_obs;
         self.st.env_steps += n as u64;
         self.st.iterations += 1;
@@ -376,7 +383,10 @@ impl Trainer {
         let t = Instant::now();
         self.st.keep_rng(&self.rng);
         let env_file = EnvFile { snapshot: self.env.snapshot()?, obs: self.obs.clone(), episode_returns: self.ep_returns.clone() };
-        let state_json = serde_json::to_vec_pretty(&self.st)?;
+        self.st.nstep = Some(self.nstep.clone());
+        let state_json = serde_json::to_vec_pretty(&self.st);
+        self.st.nstep = None;
+        let state_json = state_json?;
         let keep_replay = self.cfg.train.checkpoint_replay;
         let (learner, replay) = (&self.learner, &self.replay);
         let best = self.dir.join(BEST_POLICY);

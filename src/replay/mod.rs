@@ -23,6 +23,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::io::tensorfile::{get_rng, put_rng, TensorFile, TensorFileWriter};
 use crate::sac::Batch;
 
+pub mod nstep;
+pub use nstep::NStepWindow;
+
 /// Where the ring lives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RingStorage {

@@ -15,7 +15,7 @@ IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD
 the PD on the same pairs are meaningful (cspr's evaluation set is not reproduced here).
 
     pip install numpy casadi
-    python3 scripts/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv]   # 3-5 s a pair on one core
+    python3 scripts/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv] [CURVES.csv]   # 3-5 s a pair on one core
 
 With a third argument it also writes its pairs as a CSV that `cspr eval --pairs` reads, so the
 numpy loop can be checked against cspr's f64 reference: on the 200 pairs,
@@ -153,6 +153,11 @@ def main():
         a, b = 1e3 * err_pd[:, sel].mean(), 1e3 * err_opt[:, sel].mean()
         print(f'{name} ({sel.sum()} pairs): mean error over 20 s, tuned PD {a:.3f} mm, '
               f'best plan {b:.3f} mm: ratio {b / a:.3f}')
+    if len(sys.argv) > 4:   # the mean error at every step, PD and best plan, beside `cspr eval --out`'s eval_steps.csv
+        with open(sys.argv[4], 'w') as f:
+            f.write('step,time,pd_mean_error,plan_mean_error\n')
+            for k in range(STEPS):
+                f.write(f'{k + 1},{(k + 1) * h.dt:.6f},{err_pd[k].mean():.9f},{err_opt[k].mean():.9f}\n')
     ratio = err_opt.sum(0) / err_pd.sum(0)
     print('per-pair ratio, percentiles 10/50/90:', np.percentile(ratio, [10, 50, 90]).round(3))
     dx = pt[:, 0] - p0[:, 0]

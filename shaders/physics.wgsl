@@ -52,11 +52,6 @@ struct Params {
     k_distance: f32,
     k_rate: f32,
     residual_fade: f32,
-    residual_fade_speed: f32,
-    // The uniform's size a multiple of 16 bytes.
-    pad0: f32,
-    pad1: f32,
-    pad2: f32,
 }
 
 // Below this cable length the unit vector is taken as zero (the mass sits on the anchor).
@@ -231,12 +226,11 @@ fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
     return allocate(p, pd_desired_acceleration(p, v, p_d));
 }
 
-// The residual's fade near the target, d / (d + residual_fade) with d = |p_d - p| +
-// residual_fade_speed |v| (1 without a fade).
+// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
 fn residual_fade_factor(s: EnvState) -> f32 {
     if (prm.residual_fade > 0.0) {
-        let d = length(s.p_d - s.p) + prm.residual_fade_speed * length(s.v);
-        return d / (d + prm.residual_fade);
+        let eps = length(s.p_d - s.p);
+        return eps / (eps + prm.residual_fade);
     }
     return 1.0;
 }

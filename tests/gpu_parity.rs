@@ -331,11 +331,6 @@ fn other_task_modes() {
         cfg.task.k_distance = if around_pd { 0.5 } else { 0.0 };
         cfg.task.k_rate = if action == ActionMode::PdResidual { 0.05 } else { 0.0 };
         cfg.task.residual_fade = if around_pd { 0.02 } else { 0.0 };
-        // The fade's speed term (one function for both modes around the PD) is checked where no
-        // rate penalty rides on the tensions: on `pd_residual` with k_rate 0.05 one env of this
-        // seeded run differs by 3e-4 in reward (about 6e-3 N in tension, positions equal), past
-        // the tolerance below; not yet explained.
-        cfg.task.residual_fade_speed = if action == ActionMode::PdAccelResidual { 0.1 } else { 0.0 };
         cfg.robot.tension_mapping = TensionMapping::Half;
         let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
         let mut c = CpuEnv::new(&cfg, N).expect("cpu env");

@@ -690,12 +690,6 @@ fn the_residual_fades_near_the_target() {
         c.task.action = ActionMode::PdResidual;
         c.task.residual_scale = 0.3;
     });
-    let moving = prm_with(|c| {
-        c.task.action = ActionMode::PdResidual;
-        c.task.residual_scale = 0.3;
-        c.task.residual_fade = fade;
-        c.task.residual_fade_speed = 0.1;
-    });
     let target = V2::new(0.6, 0.05);
     let mut r = ChaCha8Rng::seed_from_u64(5);
     let mut checked = 0;
@@ -715,11 +709,6 @@ fn the_residual_fades_near_the_target() {
         let f = eps / (eps + fade);
         assert!((action::residual_fade_factor(&s, &faded) - f).abs() < 1e-12);
         assert_eq!(action::residual_fade_factor(&s, &plain), 1.0);
-        // With the speed term, a moving mass keeps more of the residual, a resting one the same.
-        let d = eps + 0.1 * s.v.norm();
-        assert!((action::residual_fade_factor(&s, &moving) - d / (d + fade)).abs() < 1e-12);
-        assert!(action::residual_fade_factor(&s, &moving) >= f);
-        assert_eq!(action::residual_fade_factor(&EnvState { v: V2::zeros(), ..s }, &moving), f);
         for i in 0..2 {
             let (dp, df) = (tp[i] - base[i], tf[i] - base[i]);
             assert!((df - f * dp).abs() < 1e-9, "residual {df} vs {f} x {dp} at eps {eps}");

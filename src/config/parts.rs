@@ -167,10 +167,6 @@ pub struct TaskConfig {
     /// eps / (eps + residual_fade), eps = |p_d - p| in m (0: no fade). With `pd_residual` the
     /// controller alone holds the target, so a small bias of the policy cannot cost precision.
     pub residual_fade: f64,
-    /// Keeps the residual while the mass moves: the fade's eps becomes |p_d - p| +
-    /// residual_fade_speed |v| (s; 0: the distance alone), so braking onto the target has the
-    /// residual's authority and only a mass at rest near it is left to the controller.
-    pub residual_fade_speed: f64,
     /// Factor on p_d - p in the relative observation.
     pub obs_error_scale: f64,
 }
@@ -199,7 +195,6 @@ impl Default for TaskConfig {
             action: ActionMode::Absolute,
             residual_scale: 1.0,
             residual_fade: 0.0,
-            residual_fade_speed: 0.0,
             obs_error_scale: 1.0,
         }
     }

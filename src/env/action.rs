@@ -24,12 +24,11 @@ pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
     allocate(s, pd_desired_acceleration(s, prm), prm)
 }
 
-/// The residual's fade near the target, d / (d + residual_fade) with d = |p_d - p| +
-/// residual_fade_speed |v| (1 without a fade).
+/// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
 pub fn residual_fade_factor(s: &EnvState, prm: &Params) -> f64 {
     if prm.residual_fade > 0.0 {
-        let d = (s.target - s.p).norm() + prm.residual_fade_speed * s.v.norm();
-        d / (d + prm.residual_fade)
+        let eps = (s.target - s.p).norm();
+        eps / (eps + prm.residual_fade)
     } else {
         1.0
     }

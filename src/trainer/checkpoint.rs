@@ -129,3 +129,22 @@ impl EnvFile {
         })
     }
 }
+
+/// The transitions held back for n-step returns (`sac.n_step`), in their own file of a checkpoint.
+pub const NSTEP_FILE: &str = "nstep.json";
+
+/// The n-step window of checkpoint `ckpt`, checked against the run's `n`, `gamma` and number of
+/// envs. A checkpoint written before n-step returns has no file: it was one-step, nothing held.
+pub fn load_nstep(ckpt: &Path, n: usize, gamma: f64, envs: usize) -> Result<crate::replay::NStepWindow> {
+    let path = ckpt.join(NSTEP_FILE);
+    if !path.exists() {
+        if n == 1 {
+            return crate::replay::NStepWindow::new(n, gamma, envs);
+        }
+        bail!("{} is missing, but the run has sac.n_step = {n}", path.display());
+    }
+    let bytes = fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let w: crate::replay::NStepWindow = serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+    w.check(n, gamma, envs).with_context(|| format!("{}", path.display()))?;
+    Ok(w)
+}

@@ -163,12 +163,13 @@ impl Trainer {
         } else {
             None
         };
-        let (mut st, mut learner, replay, obs, ep_returns) = match &state {
+        let (n_step, gamma) = (cfg.sac.n_step, cfg.sac.gamma);
+        let (st, mut learner, replay, obs, ep_returns, nstep) = match &state {
             RunState::Fresh => {
                 let obs = env.reset(seed)?;
                 let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
                 let replay = ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, seed ^ REPLAY_SEED_SALT)?;
-                (TrainerState::fresh(&cfg), learner, replay, obs, vec![0.0; n])
+                (TrainerState::fresh(&cfg), learner, replay, obs, vec![0.0; n], NStepWindow::new(n_step, gamma, n)?)
             }
             RunState::Checkpoint(ckpt) => {
                 let path = ckpt.join("trainer.json");
@@ -186,11 +187,11 @@ impl Trainer {
                 };
                 let ef = EnvFile::load(&ckpt.join("env.safetensors"), n)?;
                 env.restore(&ef.snapshot)?;
-                (st, learner, replay, ef.obs, ef.episode_returns)
+                let nstep = checkpoint::load_nstep(ckpt, n_step, gamma, n)?;
+                (st, learner, replay, ef.obs, ef.episode_returns, nstep)
             }
         };
         learner.set_threads(learner_threads(cfg.train.threads))?;
-        let nstep = st.take_nstep(&cfg)?;
         Ok(Self {
             nstep,
             rng: st.rng()?,
@@ -383,10 +384,8 @@ impl Trainer {
         let t = Instant::now();
         self.st.keep_rng(&self.rng);
         let env_file = EnvFile { snapshot: self.env.snapshot()?, obs: self.obs.clone(), episode_returns: self.ep_returns.clone() };
-        self.st.nstep = Some(self.nstep.clone());
-        let state_json = serde_json::to_vec_pretty(&self.st);
-        self.st.nstep = None;
-        let state_json = state_json?;
+        let state_json = serde_json::to_vec_pretty(&self.st)?;
+        let nstep_json = serde_json::to_vec(&self.nstep)?;
         let keep_replay = self.cfg.train.checkpoint_replay;
         let (learner, replay) = (&self.learner, &self.replay);
         let best = self.dir.join(BEST_POLICY);
@@ -397,6 +396,7 @@ impl Trainer {
             }
             env_file.save(&tmp.join("env.safetensors"))?;
             write_atomic(&tmp.join("trainer.json"), &state_json)?;
+            write_atomic(&tmp.join(checkpoint::NSTEP_FILE), &nstep_json)?;
             if best.exists() {
                 std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
             }

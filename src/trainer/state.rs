@@ -1,8 +1,7 @@
-//! The trainer's own state (apart from learner, replay and env, which have their own files):
+//! The trainer's own state (apart from learner, replay, env and the n-step window, which have their own files):
 //! counters, schedules, the current log interval's accumulators, stage timers. Written as
 //! `trainer.json` in every checkpoint.
 use crate::config::Config;
-use crate::replay::NStepWindow;
 use crate::sac::UpdateStats;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -61,10 +60,6 @@ pub(super) struct TrainerState {
     pub(super) last_log_wall: f64,
     pub(super) last_log_steps: u64,
     pub(super) last_log_updates: u64,
-    /// The transitions held back for n-step returns (`sac.n_step`); absent from checkpoints
-    /// written before n-step returns, which were all one-step (nothing held).
-    #[serde(default)]
-    pub(super) nstep: Option<NStepWindow>,
 }
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
@@ -112,21 +107,6 @@ impl TrainerState {
             last_log_wall: 0.0,
             last_log_steps: 0,
             last_log_updates: 0,
-            nstep: None,
-        }
-    }
-
-    /// The n-step window of this run (from the checkpoint where one was kept, else empty),
-    /// checked against the config.
-    pub(super) fn take_nstep(&mut self, cfg: &Config) -> anyhow::Result<NStepWindow> {
-        let (n, g, envs) = (cfg.sac.n_step, cfg.sac.gamma, cfg.train.num_envs);
-        match self.nstep.take() {
-            Some(w) => {
-                w.check(n, g, envs)?;
-                Ok(w)
-            }
-            None if self.env_steps == 0 || n == 1 => NStepWindow::new(n, g, envs),
-            None => anyhow::bail!("trainer.json holds no n-step window, but the run has sac.n_step = {n}"),
         }
     }
 

@@ -5,8 +5,8 @@ For each of pd-headroom.py's 200 random start/target pairs (its seed, its numpy 
 tension sequence of the first N steps that minimises the summed distance to the target is solved
 for with CasADi's IPOPT (direct multiple shooting: one state per step, the same RK4 step at 5 ms as
 constraints, tensions in [0, 20] N, the walls as bounds on the position; warm start: the PD's own
-trajectory). Each solution is then tracked through pd-headroom.py's numpy physics (with its
-walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like `cspr eval`
+trajectory). Each solution is then tracked through cspr_env's numpy physics (configs/residual-pd.toml's
+robot, with its walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like `cspr eval`
 scores: the mean distance over a 20-s episode. That closed-loop score is what is reported, so a
 solver that stopped early or a model mismatch can only make the optimum look worse.
 
@@ -71,7 +71,8 @@ def closed_loop(p0, pt, plan=None):
 
 
 def rk4_step():
-    """pd-headroom.py's RK4 step, symbolic: state [p, v], tensions u."""
+    """cspr_env's RK4 step (src/env/dynamics.rs), symbolic for CasADi: state [p, v], tensions u;
+    the cable's length is smoothed by 1e-12 m^2 where cspr_env guards it with a minimum length."""
     x, u = ca.SX.sym('x', 4), ca.SX.sym('u', 2)
 
     def f(s):

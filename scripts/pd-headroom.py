@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """A probe of issue 12's headroom: do simple nonlinear feedback laws beat the tuned PD?
 
-A numpy prototype, not cspr's physics: the README's closed loop (RK4 at 5 ms, walls, Table 1's
-robot) with cspr's controller structure (a desired acceleration, the force m (a_d - g), the exact
-box-constrained least-squares tensions in [0, 20] N) and its own 200 random start/target pairs
+A numpy prototype on cspr's physics (scripts/cspr_env.py with configs/residual-pd.toml: RK4 at
+5 ms, walls, Table 1's robot) with cspr's controller structure (a desired acceleration, the force
+m (a_d - g), the exact box-constrained least-squares tensions in [0, 20] N) and its own 200 random start/target pairs
 over 10-s episodes (cspr's evaluation set is not reproduced here; only ratios to the PD on the
 same pairs are meaningful). Compared with the tuned PD (omega_n 12, zeta 0.8): a gain schedule
 (omega from w_far far away to w_near close in), a square-root braking law (the desired speed
@@ -12,15 +12,23 @@ a weaker braking deceleration when the target is above (only gravity pulls down)
 
     python3 scripts/pd-headroom.py        # about 30 s on one core (numpy)
 """
+import pathlib
+
 import numpy as np
 
-A = np.array([[0.0, -0.3], [0.0, 0.3]]); m = 0.5; g = np.array([9.81, 0.0]); dt = 0.005; t_hi = 20.0
-lo = np.array([0.005, -0.6]); hi = np.array([1.5, 0.6])
+from cspr_env import Params, apply_walls, cable_units, load_config, rk4_step
+
+# The robot, step and walls of configs/residual-pd.toml (Table 1, RK4 at 5 ms, tensions in [0, 20] N),
+# stepped by cspr_env's physics (the numpy copy that sb3-peer.py --parity-check holds to cspr).
+P = Params(load_config(pathlib.Path(__file__).resolve().parent.parent / 'configs' / 'residual-pd.toml'))
+A = np.array(P.anchors); m = P.mass; g = np.array([P.gx, P.gy]); dt = P.dt; t_hi = P.t_hi
+lo = np.array([P.walls['x'][0], P.walls['y'][0]]); hi = np.array([P.walls['x'][1], P.walls['y'][1]])
 
 
 def units(p):
-    d = A[None] - p[:, None]; L = np.linalg.norm(d, axis=2, keepdims=True)
-    return np.where(L > 1e-9, d / np.where(L > 1e-9, L, 1), 0.0)
+    """The cables' unit vectors at positions p (n, 2): (n, cable, 2)."""
+    (e1x, e1y), (e2x, e2y) = cable_units(p[:, 0], p[:, 1], P)
+    return np.stack([np.stack([e1x, e1y], 1), np.stack([e2x, e2y], 1)], 1)
 
 
 def residual(E, t, f):
@@ -49,18 +57,14 @@ def box_lsq(E, f):
     return best
 
 
-def accel(p, t):
-    E = units(p); return (t[:, 0:1] * E[:, 0] + t[:, 1:2] * E[:, 1]) / m + g
-
-
 def rk4(p, v, t):
-    k1p, k1v = v, accel(p, t); k2p, k2v = v + k1v * dt / 2, accel(p + k1p * dt / 2, t)
-    k3p, k3v = v + k2v * dt / 2, accel(p + k2p * dt / 2, t); k4p, k4v = v + k3v * dt, accel(p + k3p * dt, t)
-    return p + (k1p + 2 * k2p + 2 * k3p + k4p) * dt / 6, v + (k1v + 2 * k2v + 2 * k3v + k4v) * dt / 6
+    px, py, vx, vy = rk4_step(p[:, 0], p[:, 1], v[:, 0], v[:, 1], t[:, 0], t[:, 1], P)
+    return np.stack([px, py], 1), np.stack([vx, vy], 1)
 
 
 def walls(p, v):
-    q = np.clip(p, lo, hi); return q, np.where(p < lo, np.maximum(v, 0), np.where(p > hi, np.minimum(v, 0), v))
+    px, py, vx, vy = apply_walls(p[:, 0], p[:, 1], v[:, 0], v[:, 1], P.walls)
+    return np.stack([px, py], 1), np.stack([vx, vy], 1)
 
 
 def pairs(n=200, seed=1):

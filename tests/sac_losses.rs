@@ -445,7 +445,7 @@ fn selected_and_dense_action_gradients_agree() {
 
 #[test]
 fn losses_over_row_blocks_equal_the_whole_batch() {
-    use cspr::sac::losses::{actor_loss_chunked, critic_loss_chunked, critic_target_chunked};
+    use cspr::sac::losses::{actor_loss_chunked, critic_loss_chunked, critic_step_split, critic_target_chunked, RowSplit};
     for k in KERNELS {
         let (actor_ref, q_ref, d) = problem(Activation::Relu, 31, true); // 19 rows
         let (amlp, _) = build(std::slice::from_ref(&actor_ref), k);
@@ -464,6 +464,10 @@ fn losses_over_row_blocks_equal_the_whole_batch() {
             assert_eq!(vec1(&y), vec1(&yc), "rows are independent: identical targets");
             let cc = critic_loss_chunked(&critic, &batch, &y, chunk).unwrap();
             let ac = actor_loss_chunked(&actor, &critic, &batch.obs, &eps, 0.4, chunk).unwrap();
+            // The learner's fused pass (targets and loss block by block) is the two calls exactly.
+            let fused = critic_step_split(&actor, &target, &critic, &batch, &eps, 0.4, 0.95, &RowSplit::blocks(chunk)).unwrap();
+            assert_eq!((fused.loss, fused.q_mean), (cc.loss, cc.q_mean), "chunk {chunk}");
+            assert_eq!(grads_flat(&fused.grads, 2), grads_flat(&cc.grads, 2), "chunk {chunk}");
             assert!((c.loss - cc.loss).abs() < 1e-5 * (1.0 + c.loss.abs()));
             assert!((c.q_mean - cc.q_mean).abs() < 1e-5);
             assert!((a.loss - ac.loss).abs() < 1e-5 * (1.0 + a.loss.abs()));

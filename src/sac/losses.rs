@@ -99,34 +99,7 @@ pub fn critic_loss_chunked(critic: &Critic, batch: &Batch, target: &Tensor, chun
 
 /// [`critic_loss`] with the rows spread as `split` says; the parts' sums are added in part order.
 pub fn critic_loss_split(critic: &Critic, batch: &Batch, target: &Tensor, split: &RowSplit) -> anyhow::Result<CriticLoss> {
-    let b = batch.len() as f64;
-    let parts = split.map(batch.len(), |part| {
-        let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
-        for rows in split.blocks_of(part) {
-            let batch = batch.rows(rows.start, rows.len())?;
-            let (q, tape) = critic.forward_taped(&batch.obs, &batch.action)?; // [2, b, 1]
-            let diff = q.broadcast_sub(&target.narrow(0, rows.start, rows.len())?.reshape((1, (), 1))?)?;
-            loss += scalar(&diff.sqr()?.sum_all()?)? * 0.5 / b;
-            q_sum += scalar(&q.sum_all()?)?;
-            // dJ/dQ_i = (Q_i - y) / B
-            let g = critic.weight_grads(&tape, &diff.affine(1.0 / b, 0.0)?)?;
-            grads = Some(match grads {
-                None => g,
-                Some(acc) => acc.add(&g, critic.mlp.kernels)?,
-            });
-        }
-        Ok((loss, q_sum, grads.context("empty part")?))
-    })?;
-    let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
-    for (l, q, g) in parts {
-        loss += l;
-        q_sum += q;
-        grads = Some(match grads {
-            None => g,
-            Some(acc) => acc.add(&g, critic.mlp.kernels)?,
-        });
-    }
-    Ok(CriticLoss { loss: loss as f32, q_mean: (q_sum / (2.0 * b)) as f32, grads: grads.context("empty batch")? })
+    critic_loss_over(critic, batch, split, |_, rows| Ok(target.narrow(0, rows.start, rows.len())?))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -143,16 +116,30 @@ pub fn critic_step_split(
     gamma: f64,
     split: &RowSplit,
 ) -> anyhow::Result<CriticLoss> {
+    critic_loss_over(critic, batch, split, |block, rows| {
+        critic_target(actor, target_critic, block, &eps_next.narrow(0, rows.start, rows.len())?, alpha, gamma)
+    })
+}
+
+/// The critic loss over `split`'s blocks, each block's targets `[rows]` from `target_of(block,
+/// rows)` (`rows`: the block's place in `batch`).
+fn critic_loss_over(
+    critic: &Critic,
+    batch: &Batch,
+    split: &RowSplit,
+    target_of: impl Fn(&Batch, std::ops::Range<usize>) -> anyhow::Result<Tensor> + Sync,
+) -> anyhow::Result<CriticLoss> {
     let b = batch.len() as f64;
     let parts = split.map(batch.len(), |part| {
         let (mut loss, mut q_sum, mut grads) = (0.0, 0.0, None::<MlpGrads>);
         for rows in split.blocks_of(part) {
-            let batch = batch.rows(rows.start, rows.len())?;
-            let y = critic_target(actor, target_critic, &batch, &eps_next.narrow(0, rows.start, rows.len())?, alpha, gamma)?;
-            let (q, tape) = critic.forward_taped(&batch.obs, &batch.action)?; // [2, b, 1]
+            let block = batch.rows(rows.start, rows.len())?;
+            let y = target_of(&block, rows)?;
+            let (q, tape) = critic.forward_taped(&block.obs, &block.action)?; // [2, b, 1]
             let diff = q.broadcast_sub(&y.reshape((1, (), 1))?)?;
             loss += scalar(&diff.sqr()?.sum_all()?)? * 0.5 / b;
             q_sum += scalar(&q.sum_all()?)?;
+            // dJ/dQ_i = (Q_i - y) / B
             let g = critic.weight_grads(&tape, &diff.affine(1.0 / b, 0.0)?)?;
             grads = Some(match grads {
                 None => g,

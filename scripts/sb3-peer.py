@@ -20,6 +20,8 @@ Requirements: scripts/sb3-peer-requirements.txt (stable-baselines3, torch, gymna
 
 Outputs (in --out)
     config.toml         the config as resolved (defaults, overrides, --seed, --steps)
+    run.json            {"group": "sb3-" + the config's name, "seed"}: `cspr report` draws SB3's runs
+                        beside cspr's (configs/report/sb3.toml)
     metrics.csv         one row per train.log_interval env steps, cspr's metrics.csv columns where SB3 has them
                         (env_steps, updates, wall_s, reward_mean = mean reward per env step over the
                         interval, episode_return, train_error, losses, alpha, last evaluation)
@@ -488,6 +490,12 @@ def fmt(v):
     return str(v)
 
 
+def run_info(config_path, seed):
+    """run.json as cspr writes it, so that `cspr report` groups SB3's runs apart from cspr's:
+    group "sb3-" + the config's name."""
+    return {"group": "sb3-" + os.path.splitext(os.path.basename(config_path))[0], "seed": seed}
+
+
 def train(args, cfg):
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
@@ -502,6 +510,8 @@ def train(args, cfg):
     with open(os.path.join(out, "config.toml"), "w") as f:
         f.write("# resolved by scripts/sb3-peer.py\n" + toml_dump(cfg))
     seed = int(cfg["train"]["seed"])
+    with open(os.path.join(out, "run.json"), "w") as f:
+        json.dump(run_info(args.config, seed), f)
     total = int(cfg["train"]["total_env_steps"])
     env = make_gym_env(cfg, seed)
     model = build_model(cfg, env, seed, "cpu")

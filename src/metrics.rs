@@ -5,28 +5,42 @@ use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
 
 /// One log row. Timing columns (`wall_s`, `*_per_s`, `time_*`) vary between machines and runs;
-/// every other column is a pure function of the config and seed.
+/// every other column is a pure function of the config and seed. Reading, only `env_steps`,
+/// `updates`, `wall_s` and `reward_mean` must be there: a peer's log with fewer columns (SB3's, by
+/// scripts/sb3-peer.py) is read with the others empty or zero.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct MetricsRow {
     pub env_steps: u64,
     pub updates: u64,
     pub wall_s: f64,
+    #[serde(default)]
     pub env_steps_per_s: f64,
+    #[serde(default)]
     pub updates_per_s: f64,
     /// Mean reward per env step over the interval.
     pub reward_mean: f64,
     /// Mean undiscounted return of the episodes that ended in the interval (empty if none).
+    #[serde(default)]
     pub episode_return: Option<f64>,
     /// Mean distance to the target over the interval's training steps (m).
+    #[serde(default)]
     pub train_error: f64,
+    #[serde(default)]
     pub critic_loss: Option<f64>,
+    #[serde(default)]
     pub actor_loss: Option<f64>,
+    #[serde(default)]
     pub alpha: Option<f64>,
     /// -E[log pi(a|s)] of the latest update's batch.
+    #[serde(default)]
     pub entropy: Option<f64>,
+    #[serde(default)]
     pub q_mean: Option<f64>,
+    #[serde(default)]
     pub eval_mean_error: Option<f64>,
+    #[serde(default)]
     pub eval_final_error: Option<f64>,
+    #[serde(default)]
     pub eval_success: Option<f64>,
     /// Final error and success of the latest evaluation on the holdable targets.
     #[serde(default)]
@@ -34,17 +48,26 @@ pub struct MetricsRow {
     #[serde(default)]
     pub eval_holdable_success: Option<f64>,
     /// Latest score on the selection set (holdable final error + mean error, m; lower is better).
+    #[serde(default)]
     pub select_score: Option<f64>,
     /// Env steps of the policy kept as the best so far.
+    #[serde(default)]
     pub best_env_steps: Option<u64>,
     /// Actions with a NaN in the interval (replaced by 0 in the env).
+    #[serde(default)]
     pub invalid_actions: u64,
     /// Seconds in each stage since the start of the run.
+    #[serde(default)]
     pub time_env_s: f64,
+    #[serde(default)]
     pub time_transfer_s: f64,
+    #[serde(default)]
     pub time_actor_s: f64,
+    #[serde(default)]
     pub time_update_s: f64,
+    #[serde(default)]
     pub time_eval_s: f64,
+    #[serde(default)]
     pub time_checkpoint_s: f64,
 }
 
@@ -86,12 +109,15 @@ impl MetricsLog {
 
 pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
     let mut r = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let recs: Vec<csv::Result<MetricsRow>> = r.deserialize().collect();
+    let last = recs.len().saturating_sub(1);
     let mut rows = vec![];
-    for rec in r.deserialize() {
+    for (i, rec) in recs.into_iter().enumerate() {
         match rec {
             Ok(row) => rows.push(row),
-            // A row cut short by a crash ends the file.
-            Err(_) => break,
+            // A last row cut short by a crash ends the file.
+            Err(_) if i == last => break,
+            Err(e) => return Err(e).with_context(|| format!("{}: data row {} is not a metrics row", path.display(), i + 1)),
         }
     }
     Ok(rows)

@@ -102,3 +102,50 @@ fn smoothing_is_a_trailing_mean() {
         assert!((y - w).abs() < 1e-12, "{y} vs {w}");
     }
 }
+
+/// metrics.csv as scripts/sb3-peer.py writes it: cspr's core columns, not its learner's.
+const PEER_HEADER: &str = "env_steps,updates,wall_s,env_steps_per_s,updates_per_s,reward_mean,episode_return,train_error,\
+critic_loss,actor_loss,alpha,ent_coef_loss,eval_mean_error,eval_final_error,eval_success,eval_holdable_final_error,\
+eval_holdable_success,invalid_actions,time_eval_s";
+
+#[test]
+fn a_peers_run_with_fewer_metrics_columns_is_read_and_drawn_beside_cspr_runs() {
+    let root = tempfile::tempdir().unwrap();
+    let runs = root.path().join("runs");
+    fake_run(&runs.join("cspr/seed-0"), "paper-a", 0, 0.10, 10);
+    let peer = runs.join("sb3/seed-1");
+    fake_run(&peer, "sb3-paper-a", 1, 0.30, 10);
+    let mut csv = format!("{PEER_HEADER}\n");
+    for i in 0..10 {
+        csv.push_str(&format!("{},{},{},1.0,1.0,{},,0.5,0.1,-1.0,0.2,-0.3,,,,,,0,0.0\n", 4000 * (i + 1), 4000 * i, 10 * (i + 1), -1.0 + 0.05 * i as f64));
+    }
+    std::fs::write(peer.join("metrics.csv"), csv).unwrap();
+    let rows = cspr::metrics::read_metrics(&peer.join("metrics.csv")).unwrap();
+    assert_eq!(rows.len(), 10);
+    assert_eq!((rows[9].env_steps, rows[9].reward_mean, rows[9].entropy), (40000, -1.0 + 0.45, None));
+    let spec = root.path().join("spec.toml");
+    std::fs::write(&spec, "[[figure]]\nname = \"vs\"\nkind = \"reward\"\ntitle = \"cspr against a peer\"\ngroups = [\"paper-a\", \"sb3-paper-a\"]\n").unwrap();
+    let out = root.path().join("out");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["report".as_ref(), runs.as_os_str(), "--spec".as_ref(), spec.as_os_str(), "--out".as_ref(), out.as_os_str()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && !err.contains("skipping"), "{err}");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let peer_group = s["groups"].as_array().unwrap().iter().find(|g| g["group"] == "sb3-paper-a").expect("the peer's group");
+    assert_eq!(peer_group["runs"], 1);
+    assert!(out.join("vs.png").exists());
+}
+
+#[test]
+fn a_malformed_metrics_row_is_an_error_and_a_cut_short_last_row_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("metrics.csv");
+    let good = format!("{PEER_HEADER}\n4000,3745,10,1,1,-0.5,,0.5,,,,,,,,,,0,0\n");
+    std::fs::write(&path, format!("{good}8000,7745,20,1,1,-0.4,,0.4,,,,,,,,,,0,0\n12000,11745,3")).unwrap();
+    assert_eq!(cspr::metrics::read_metrics(&path).unwrap().len(), 2, "a crash's half row ends the file");
+    std::fs::write(&path, format!("{good}8000,7745,twenty,1,1,-0.4,,0.4,,,,,,,,,,0,0\n12000,11745,30,1,1,-0.3,,0.3,,,,,,,,,,0,0\n")).unwrap();
+    let e = format!("{:#}", cspr::metrics::read_metrics(&path).unwrap_err());
+    assert!(e.contains("metrics.csv") && e.contains("row 2"), "{e}");
+}

@@ -6,7 +6,8 @@
 // Choices fixed for a pipeline (pipeline-overridable constants, set from the Config at pipeline
 // creation so the compiler removes the branches not taken). No kernel branches on a uniform
 // value alone: lavapipe (Mesa 22) inlines such uniforms and recompiles the shader at every
-// dispatch (measured: 2 ms per dispatch).
+// dispatch (measured: 2-7 ms per dispatch, and the compiled shaders are never freed);
+// tests/gpu_wgsl_rules.rs finds any such branch.
 override INTEGRATOR: u32 = 1u;   // 0 euler, 1 rk4
 override REWARD: u32 = 2u;       // 0 r1, 1 r2, 2 r3
 override WORKSPACE: u32 = 0u;    // 0 walls, 1 terminate, 2 free
@@ -226,13 +227,11 @@ fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
     return allocate(p, pd_desired_acceleration(p, v, p_d));
 }
 
-// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
+// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade), through
+// a select: a branch on the uniform alone is what lavapipe inlines (tests/gpu_wgsl_rules.rs).
 fn residual_fade_factor(s: EnvState) -> f32 {
-    if (prm.residual_fade > 0.0) {
-        let eps = length(s.p_d - s.p);
-        return eps / (eps + prm.residual_fade);
-    }
-    return 1.0;
+    let eps = length(s.p_d - s.p);
+    return select(1.0, eps / (eps + prm.residual_fade), prm.residual_fade > 0.0);
 }
 
 // Tensions (N) for a sanitized normalized action at state s, per `task.action` (src/env/action.rs).

@@ -141,6 +141,16 @@ def sample_pair(seed, env, episode, P):
     return in_box(u[0], u[1], P.start_box), in_box(u[2], u[3], P.target_box)
 
 
+def eval_pairs(cfg, episodes=None, seed=None):
+    """cspr's evaluation set (src/eval.rs EvalSet::from_config): starts and targets, pair i drawn
+    with (eval.seed, env i, episode 0)."""
+    P = Params(cfg)
+    n = int(episodes if episodes is not None else cfg["eval"]["episodes"])
+    sd = int(seed if seed is not None else cfg["eval"]["seed"])
+    pairs = [sample_pair(sd, i, 0, P) for i in range(n)]
+    return [p[0] for p in pairs], [p[1] for p in pairs]
+
+
 # --------------------------------------------------------------------------------------------
 # Params and the physics (src/env/dynamics.rs), vectorized over environments (numpy f64 arrays
 # of shape [n]); every expression keeps cspr's operation order so results agree bit for bit.

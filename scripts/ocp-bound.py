@@ -16,6 +16,7 @@ the PD on the same pairs are meaningful (cspr's evaluation set is not reproduced
 
     pip install numpy casadi
     python3 scripts/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv] [CURVES.csv]   # 3-5 s a pair on one core
+    python3 scripts/ocp-bound.py --cspr-eval configs/residual-pd.toml 200 200   # on cspr's evaluation set
 
 With a third argument it also writes its pairs as a CSV that `cspr eval --pairs` reads, so the
 numpy loop can be checked against cspr's f64 reference: on the 200 pairs,
@@ -34,6 +35,13 @@ spec = importlib.util.spec_from_file_location('headroom', pathlib.Path(__file__)
 h = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(h)
 
+# --cspr-eval CONFIG: the first `pairs` pairs of cspr's evaluation set of CONFIG (eval.seed), the
+# very pairs `cspr eval --episodes PAIRS` scores, instead of pd-headroom.py's own.
+CSPR_EVAL = None
+if '--cspr-eval' in sys.argv:
+    i = sys.argv.index('--cspr-eval')
+    CSPR_EVAL = sys.argv[i + 1]
+    del sys.argv[i:i + 2]
 N = int(sys.argv[1]) if len(sys.argv) > 1 else 400   # optimised steps (2 s); the PD after them
 n = int(sys.argv[2]) if len(sys.argv) > 2 else 200
 STEPS = 4000                                           # cspr eval's 20-s episode
@@ -117,8 +125,17 @@ def optimise(F, p0, pt, warm_x, warm_u):
         return opti.debug.value(X).T, opti.debug.value(U).T, opti.debug.stats()['return_status']
 
 
+def cspr_eval_pairs(config, count):
+    """cspr's evaluation pairs of `config` (cspr_env.eval_pairs, held to `cspr eval --pairs` by
+    sb3-peer.py --parity-check), the starts placed inside the walls as cspr places them."""
+    from cspr_env import eval_pairs, load_config
+    starts, targets = eval_pairs(load_config(config), episodes=count)
+    p0 = h.walls(np.array(starts, dtype=float), np.zeros((count, 2)))[0]
+    return p0, np.array(targets, dtype=float)
+
+
 def main():
-    p0, pt = h.pairs(n)
+    p0, pt = cspr_eval_pairs(CSPR_EVAL, n) if CSPR_EVAL else h.pairs(n)
     if len(sys.argv) > 3:
         with open(sys.argv[3], 'w') as f:
             f.write('start_x,start_y,target_x,target_y\n')

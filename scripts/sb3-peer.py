@@ -128,7 +128,7 @@ _early_threads()
 import numpy as np  # noqa: E402
 
 from cspr_env import (  # noqa: E402  (cspr's config, RNG and physics)
-    load_config, toml_dump, sample_pair, Params, holdable, Batch,
+    load_config, toml_dump, eval_pairs, sample_pair, Params, holdable, Batch,
     tensions_from_actions, advance)
 
 
@@ -210,14 +210,6 @@ def make_gym_env(cfg, seed):
 # --------------------------------------------------------------------------------------------
 # Evaluation (src/eval.rs): the fixed pairs, full episodes, cspr's metrics.
 # --------------------------------------------------------------------------------------------
-
-
-def eval_pairs(cfg, episodes=None, seed=None):
-    P = Params(cfg)
-    n = int(episodes if episodes is not None else cfg["eval"]["episodes"])
-    sd = int(seed if seed is not None else cfg["eval"]["seed"])
-    pairs = [sample_pair(sd, i, 0, P) for i in range(n)]
-    return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
 def seqsum(xs):

@@ -5,10 +5,11 @@ For each of pd-headroom.py's 200 random start/target pairs (its seed, its numpy 
 tension sequence of the first N steps that minimises the summed distance to the target is solved
 for with CasADi's IPOPT (direct multiple shooting: one state per step, the same RK4 step at 5 ms as
 constraints, tensions in [0, 20] N, the walls as bounds on the position; warm start: the PD's own
-trajectory). Each solution is then tracked through cspr_env's numpy physics (configs/residual-pd.toml's
-robot, with its walls), the tuned PD (omega_n 12, zeta 0.8) taking over after N steps, and scored like `cspr eval`
-scores: the mean distance over a 20-s episode. That closed-loop score is what is reported, so a
-solver that stopped early or a model mismatch can only make the optimum look worse.
+trajectory). Each solution is then tracked through cspr_env's numpy physics
+(configs/residual-pd.toml's robot, with its walls), the tuned PD (omega_n 12, zeta 0.8) taking over
+after N steps, and scored like `cspr eval` scores: the mean distance over a 20-s episode. That
+closed-loop score is what is reported, so a solver that stopped early or a model mismatch can only
+make the optimum look worse.
 
 IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD is kept), so the ratio printed is an upper bound on the best any controller
 (feedback or not) can reach on these pairs: the headroom is at least this large. Only ratios to

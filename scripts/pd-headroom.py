@@ -3,8 +3,8 @@
 
 A numpy prototype on cspr's physics (scripts/cspr_env.py with configs/residual-pd.toml: RK4 at
 5 ms, walls, Table 1's robot) with cspr's controller structure (a desired acceleration, the force
-m (a_d - g), the exact box-constrained least-squares tensions in [0, 20] N) and its own 200 random start/target pairs
-over 10-s episodes (cspr's evaluation set is not reproduced here; only ratios to the PD on the
+m (a_d - g), the exact box-constrained least-squares tensions in [0, 20] N) and its own 200
+random start/target pairs over 10-s episodes (cspr's evaluation set is not reproduced here; only ratios to the PD on the
 same pairs are meaningful). Compared with the tuned PD (omega_n 12, zeta 0.8): a gain schedule
 (omega from w_far far away to w_near close in), a square-root braking law (the desired speed
 toward the target sqrt(2 a_b eps), capped by k_lin eps, tracked with gain k_v) and the same law with

@@ -97,17 +97,17 @@ impl<'m> Analysis<'m> {
 
     /// One pass over `block` of function `fi`: facts flowing into callees, locals and the result
     /// are joined into `next`; conditions found are pushed to `conds`.
-    fn walk(&self, fi: usize, f: &Function, block: &Block, next: &mut [Facts], conds: &mut Vec<(String, Option<Dep>)>) {
+    fn walk(&self, fi: usize, f: &Function, block: &Block, next: &mut [Facts], conds: &mut Vec<(&'static str, Option<Dep>)>) {
         for st in block.iter() {
             match st {
                 Statement::Block(b) => self.walk(fi, f, b, next, conds),
                 Statement::If { condition, accept, reject } => {
-                    conds.push(("if".into(), self.dep(fi, f, *condition)));
+                    conds.push(("if", self.dep(fi, f, *condition)));
                     self.walk(fi, f, accept, next, conds);
                     self.walk(fi, f, reject, next, conds);
                 }
                 Statement::Switch { selector, cases } => {
-                    conds.push(("switch".into(), self.dep(fi, f, *selector)));
+                    conds.push(("switch", self.dep(fi, f, *selector)));
                     for c in cases {
                         self.walk(fi, f, &c.body, next, conds);
                     }
@@ -116,7 +116,7 @@ impl<'m> Analysis<'m> {
                     self.walk(fi, f, body, next, conds);
                     self.walk(fi, f, continuing, next, conds);
                     if let Some(c) = break_if {
-                        conds.push(("break if".into(), self.dep(fi, f, *c)));
+                        conds.push(("break if", self.dep(fi, f, *c)));
                     }
                 }
                 Statement::Store { pointer, value } => {
@@ -136,20 +136,24 @@ impl<'m> Analysis<'m> {
         }
     }
 
-    /// Propagates facts until nothing changes (the lattice is finite, so this ends).
-    fn settle(&mut self, funcs: &[(usize, &'m Function, String)]) {
+    /// Propagates facts until nothing changes (the lattice is finite, so this ends); the
+    /// conditions of the last pass, which saw the settled facts, as (function, kind, dependence).
+    fn settle(&mut self, funcs: &[(usize, &'m Function, String)]) -> Vec<(String, &'static str, Option<Dep>)> {
         loop {
             let mut next = self.facts.clone();
-            for (fi, f, _) in funcs {
+            let mut found = vec![];
+            for (fi, f, name) in funcs {
                 for (li, (_, l)) in f.local_variables.iter().enumerate() {
                     if let Some(init) = l.init {
                         next[*fi].locals[li] = join(next[*fi].locals[li], self.dep(*fi, f, init));
                     }
                 }
-                self.walk(*fi, f, &f.body, &mut next, &mut vec![]);
+                let mut conds = vec![];
+                self.walk(*fi, f, &f.body, &mut next, &mut conds);
+                found.extend(conds.into_iter().map(|(k, d)| (name.clone(), k, d)));
             }
             if next == self.facts {
-                return;
+                return found;
             }
             self.facts = next;
         }
@@ -159,8 +163,8 @@ impl<'m> Analysis<'m> {
     /// "function: kind".
     fn uniform_branches(module: &'m Module) -> Vec<String> {
         let mut a = Analysis { module, facts: vec![] };
-        a.facts = a
-            .functions()
+        let funcs = a.functions();
+        a.facts = funcs
             .iter()
             .map(|(i, f, _)| Facts {
                 // An entry point's arguments are builtins (invocation ids): they vary.
@@ -170,7 +174,6 @@ impl<'m> Analysis<'m> {
                 result: None,
             })
             .collect();
-        let funcs = a.functions();
         a.settle(&funcs);
         // A function nobody calls may be given anything.
         for facts in &mut a.facts {
@@ -178,14 +181,8 @@ impl<'m> Analysis<'m> {
                 arg.get_or_insert(Dep::Varying);
             }
         }
-        a.settle(&funcs);
-        let mut out = vec![];
-        for (fi, f, name) in &funcs {
-            let mut conds = vec![];
-            a.walk(*fi, f, &f.body, &mut a.facts.clone(), &mut conds);
-            out.extend(conds.into_iter().filter(|(_, d)| *d == Some(Dep::Uniform)).map(|(k, _)| format!("{name}: {k}")));
-        }
-        out
+        let found = a.settle(&funcs);
+        found.into_iter().filter(|(_, _, d)| *d == Some(Dep::Uniform)).map(|(name, k, _)| format!("{name}: {k}")).collect()
     }
 }
 

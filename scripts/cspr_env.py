@@ -37,7 +37,7 @@ DEFAULTS = {
             "auto_alpha": True, "alpha_init": 1.0, "target_entropy": None, "target_update_interval": 1,
             "cpu_chunk_rows": 512, "generic_kernels": False, "matmul": "f32", "actor_out_init_scale": 1.0,
             "actor_delay_updates": 0},
-    "train": {"num_envs": 1, "updates_per_iter": 1, "batch_size": 256, "total_env_steps": 200000,
+    "train": {"algorithm": "sac", "num_envs": 1, "updates_per_iter": 1, "batch_size": 256, "total_env_steps": 200000,
               "learning_starts": 100, "buffer_size": 50000, "backend": "cpu", "device": "cpu", "seed": 0,
               "log_interval": 4000, "eval_interval": 20000, "checkpoint_interval": 20000,
               "checkpoint_replay": True, "max_wall_s": 0.0, "select_best": False, "lr_schedule": "constant",

@@ -2,12 +2,14 @@
 //! stepped in lockstep by WGSL compute shaders (wgpu) and the learner in candle.
 //!
 //! Layers, each using only those below it (ARCHITECTURE.md): `config`; `io`; `gpu` (the wgpu
-//! context); `env` (physics, then the batched backends); `sac` + `replay` (the learner);
+//! context); `env` (physics, then the batched backends); `sac` + `replay` (the learner), `apg` (the
+//! learner through the physics, on `sac`'s networks);
 //! `device`, `policy`, `eval`, `rollout`, `trainer`, `tune`, `metrics`, `plot` (orchestration);
 //! `bench`; `cli` (the command line).
 // `!(x > 0.0)` and the like are meant: they are true for NaN, which every range check must refuse.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod apg;
 pub mod bench;
 pub mod cli;
 pub mod config;

@@ -69,6 +69,9 @@ pub struct MetricsRow {
     pub time_eval_s: f64,
     #[serde(default)]
     pub time_checkpoint_s: f64,
+    /// Norm of the last update's gradient before clipping (`apg`; empty for SAC).
+    #[serde(default)]
+    pub grad_norm: Option<f64>,
 }
 
 pub struct MetricsLog {

@@ -21,7 +21,11 @@ fn every_shipped_config_parses_and_is_complete() {
         let text = std::fs::read_to_string(&f).unwrap();
         let table: toml::Table = toml::from_str(&text).unwrap();
         let defaults = toml::Value::try_from(Config::default()).unwrap();
-        for section in ["robot", "task", "sac", "train", "eval"] {
+        let mut sections = vec!["robot", "task", "sac", "train", "eval"];
+        if cfg.train.algorithm == cspr::config::Algorithm::Apg {
+            sections.push("apg");
+        }
+        for section in sections {
             let have = table.get(section).and_then(|v| v.as_table()).unwrap_or_else(|| panic!("{}: no [{section}]", f.display()));
             for key in defaults[section].as_table().unwrap().keys() {
                 assert!(have.contains_key(key), "{}: [{section}] does not set `{key}`", f.display());

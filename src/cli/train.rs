@@ -2,7 +2,7 @@
 //! `--resume` of one or more run directories.
 use super::ConfigArgs;
 use crate::config::ConfigError;
-use crate::trainer::{Progress, RunSummary, Trainer};
+use crate::trainer::{AnyTrainer, Progress, RunSummary};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -65,7 +65,7 @@ pub(super) fn run(a: Args) -> Result<()> {
             return run_side_by_side(tasks, jobs);
         }
         for dir in &a.resume {
-            let mut t = Trainer::resume(dir)?;
+            let mut t = AnyTrainer::resume(dir)?;
             if let Some(n) = threads {
                 t.set_threads(n)?;
             }
@@ -130,7 +130,7 @@ fn train_one(cfg: &crate::config::Config, name: &str, seed: u64, dir: &Path) -> 
     let mut c = cfg.clone();
     c.train.seed = seed;
     eprintln!("training {name} (seed {seed}) into {}", dir.display());
-    let mut t = Trainer::create(&c, dir, name)?;
+    let mut t = AnyTrainer::create(&c, dir, name)?;
     print_summary(&t.run(&mut Bar::default())?);
     Ok(())
 }

@@ -32,6 +32,7 @@ pub struct Config {
     pub train: TrainConfig,
     pub eval: EvalConfig,
     pub control: ControlConfig,
+    pub apg: ApgConfig,
 }
 
 /// The embedded default configuration (`configs/fast.toml`).
@@ -206,6 +207,19 @@ impl Config {
         }
         if !(tr.stop_final_error.is_finite() && tr.stop_final_error >= 0.0 && (0.0..=1.0).contains(&tr.stop_success)) {
             return Err("`train.stop_final_error` must be >= 0 and `train.stop_success` in [0, 1]".into());
+        }
+        let a = &self.apg;
+        if a.horizon == 0 {
+            return Err("`apg.horizon` must be at least 1".into());
+        }
+        if !(a.lr.is_finite() && a.lr > 0.0) {
+            return Err(format!("`apg.lr` must be a positive finite number, got {}", a.lr));
+        }
+        if !(a.grad_clip.is_finite() && a.grad_clip >= 0.0) {
+            return Err(format!("`apg.grad_clip` must be a finite number >= 0, got {}", a.grad_clip));
+        }
+        if !(a.grad_discount > 0.0 && a.grad_discount <= 1.0) {
+            return Err(format!("`apg.grad_discount` must be in (0, 1], got {}", a.grad_discount));
         }
         let e = &self.eval;
         if e.episodes == 0 || e.select_episodes == 0 {

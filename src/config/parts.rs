@@ -225,9 +225,23 @@ pub enum LearnerDevice {
     Cuda,
 }
 
+/// What learns the policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Soft Actor-Critic from replayed transitions (the paper's; `sac`).
+    #[default]
+    Sac,
+    /// Analytic policy gradients: the deterministic actor trained by backpropagation through
+    /// the differentiated physics over `apg.horizon` steps (`apg`; Brax's APG).
+    Apg,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    /// `sac` (the paper) or `apg`.
+    pub algorithm: Algorithm,
     /// Environments stepped in lockstep (N). The paper: 1.
     pub num_envs: usize,
     /// Gradient updates per iteration (G). The paper: 1.
@@ -279,6 +293,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            algorithm: Algorithm::Sac,
             num_envs: 1,
             updates_per_iter: 1,
             batch_size: 256,
@@ -509,3 +524,37 @@ impl Default for SacConfig {
     }
 }
 
+
+/// Analytic policy gradients (`train.algorithm = "apg"`): each iteration rolls the deterministic
+/// actor out from `train.num_envs` fresh start/target pairs for `horizon` steps on the f64
+/// reference physics, backpropagates the mean reward (the task's reward, `task.reward` and its
+/// penalties) through the steps (their Jacobians, `env::jacobian`) and the actor, and takes one
+/// Adam step. The actor's shape is `sac.actor_hidden` / `sac.activation` /
+/// `sac.actor_out_init_scale`, the network SAC trains and `cspr eval` runs; its log-std head is
+/// not trained. An iteration counts `num_envs * horizon` env steps against `train.*`'s
+/// intervals and limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ApgConfig {
+    /// Steps of each rollout (the gradient's horizon).
+    pub horizon: usize,
+    /// Adam learning rate of the actor (scaled by `train.lr_schedule`).
+    pub lr: f64,
+    /// Largest global norm of a gradient; longer ones are scaled down to it (0: no clipping).
+    pub grad_clip: f64,
+    /// Factor on the gradient carried back through each step (1: the exact gradient). Below 1,
+    /// a reward k steps later weighs grad_discount^k in an action's gradient: an effective
+    /// credit horizon of 1 / (1 - grad_discount) steps, trading bias for the variance that
+    /// long backpropagated products of step Jacobians carry.
+    pub grad_discount: f64,
+    /// The reward of the horizon's last step counts this many more times: the value of the rest
+    /// of an episode spent where the rollout ended, exact for a robot at rest there (0: none;
+    /// `task.episode_steps - horizon`: the evaluation's whole remaining episode).
+    pub terminal_steps: usize,
+}
+
+impl Default for ApgConfig {
+    fn default() -> Self {
+        Self { horizon: 400, lr: 1e-3, grad_clip: 1.0, grad_discount: 1.0, terminal_steps: 0 }
+    }
+}

@@ -6,14 +6,18 @@
 //! only in where their state comes from ([`RunState`]). Nothing is written into the run directory
 //! until every part (device, environments, learner) has been built, so a run that cannot start
 //! leaves no trace.
+pub mod apg;
 pub mod checkpoint;
+mod run_loop;
 mod state;
+
+use run_loop::{interval_row, restore_best_policy, run_loop, Evaluation, LoopParts, TrainLoop};
 
 pub use state::StageTimes;
 
-use crate::config::Config;
+use crate::config::{Algorithm, Config};
 use crate::env::{self, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
-use crate::eval::{self, Driver, EvalReport, EvalSet};
+use crate::eval::EvalReport;
 use crate::io::write_atomic;
 use crate::metrics::{MetricsLog, MetricsRow};
 use crate::replay::{NStepWindow, ReplayBuffer};
@@ -23,7 +27,6 @@ use candle_core::{DType, Device, Tensor};
 use checkpoint::EnvFile;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
 use state::{StatsRecord, TrainerState};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -85,10 +88,7 @@ pub struct Trainer {
     dir: PathBuf,
     device: Device,
     env: Box<dyn BatchedEnv>,
-    eval_env: Box<dyn BatchedEnv>,
-    eval_set: EvalSet,
-    /// The selection set and its env (`train.select_best`).
-    select: Option<(EvalSet, Box<dyn BatchedEnv>)>,
+    evals: Evaluation,
     learner: Learner,
     replay: ReplayBuffer,
     obs: Vec<f32>,
@@ -138,7 +138,7 @@ impl Trainer {
                     if let Some(e) = &last_err {
                         eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
                     }
-                    t.restore_best_policy(&ckpt)?;
+                    restore_best_policy(dir, &ckpt)?;
                     t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(t.st.env_steps))?);
                     return Ok(t);
                 }
@@ -154,15 +154,7 @@ impl Trainer {
         let n = cfg.train.num_envs;
         let seed = cfg.train.seed;
         let mut env = env::make_env(&train_env_config(&cfg), cfg.train.backend, n)?;
-        let eval_set = EvalSet::from_config(&cfg, cfg.eval.episodes, cfg.eval.seed);
-        let eval_env = env::make_env(&cfg, cfg.eval_backend(), eval_set.len())?;
-        let select = if cfg.train.select_best {
-            let set = EvalSet::from_config(&cfg, cfg.eval.select_episodes, cfg.eval.seed.wrapping_add(1));
-            let env = env::make_env(&cfg, cfg.eval_backend(), set.len())?;
-            Some((set, env))
-        } else {
-            None
-        };
+        let evals = Evaluation::new(&cfg)?;
         let (n_step, gamma) = (cfg.sac.n_step, cfg.sac.gamma);
         let (st, mut learner, replay, obs, ep_returns, nstep) = match &state {
             RunState::Fresh => {
@@ -199,9 +191,7 @@ impl Trainer {
             dir: dir.to_path_buf(),
             device,
             env,
-            eval_env,
-            eval_set,
-            select,
+            evals,
             learner,
             replay,
             obs,
@@ -209,20 +199,6 @@ impl Trainer {
             st,
             metrics: None,
         })
-    }
-
-    /// The best policy of a resumed run is the one its checkpoint holds (a newer file was
-    /// written after the checkpoint by the run that crashed).
-    fn restore_best_policy(&self, ckpt: &Path) -> Result<()> {
-        let in_ckpt = ckpt.join(BEST_POLICY);
-        let here = self.dir.join(BEST_POLICY);
-        if in_ckpt.exists() {
-            let bytes = std::fs::read(&in_ckpt).with_context(|| format!("cannot read {}", in_ckpt.display()))?;
-            write_atomic(&here, &bytes)?;
-        } else if here.exists() {
-            std::fs::remove_file(&here).with_context(|| format!("cannot remove {}", here.display()))?;
-        }
-        Ok(())
     }
 
     pub fn config(&self) -> &Config {
@@ -301,81 +277,15 @@ impl Trainer {
         Ok(())
     }
 
-    /// Evaluate `actor` on the evaluation set (`selection = false`) or the selection set.
-    fn evaluate_actor(&mut self, actor: &Actor, selection: bool) -> Result<EvalReport> {
-        let t = Instant::now();
-        let driver = Driver::Policy { actor, device: &self.device };
-        let (set, env) = match (&mut self.select, selection) {
-            (Some((set, env)), true) => (&*set, env.as_mut()),
-            (None, true) => anyhow::bail!("no selection set (train.select_best is off)"),
-            (_, false) => (&self.eval_set, self.eval_env.as_mut()),
-        };
-        let report = eval::evaluate(&self.cfg, env, &driver, set)?;
-        self.st.times.eval += t.elapsed().as_secs_f64();
-        if !selection {
-            self.st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
-            self.st.last_eval_holdable = Some((report.holdable.final_error, report.holdable.success_rate));
-        }
-        Ok(report)
-    }
-
     /// Evaluate the current deterministic policy on the fixed evaluation set.
     pub fn evaluate(&mut self) -> Result<EvalReport> {
         let actor = self.learner.actor().clone();
-        self.evaluate_actor(&actor, false)
-    }
-
-    /// Score the current policy on the selection set; keep it if it is the best so far.
-    fn select(&mut self) -> Result<()> {
-        let actor = self.learner.actor().clone();
-        let r = self.evaluate_actor(&actor, true)?;
-        let score = r.holdable.final_error + r.all.mean_error;
-        self.st.last_select = Some(score);
-        if score.is_finite() && self.st.best.is_none_or(|(b, _)| score < b) {
-            self.st.best = Some((score, self.st.env_steps));
-            self.export_policy(&self.dir.join(BEST_POLICY))?;
-        }
-        Ok(())
+        self.evals.evaluate(&self.cfg, &actor, &self.device, false, &mut self.st)
     }
 
     fn log_row(&mut self) -> Result<MetricsRow> {
-        let iv = std::mem::take(&mut self.st.interval);
-        let updates = self.learner.updates();
-        let dt = (self.st.wall_s - self.st.last_log_wall).max(1e-9);
-        let s = self.st.last_stats;
-        let row = MetricsRow {
-            env_steps: self.st.env_steps,
-            updates,
-            wall_s: self.st.wall_s,
-            env_steps_per_s: (self.st.env_steps - self.st.last_log_steps) as f64 / dt,
-            updates_per_s: (updates - self.st.last_log_updates) as f64 / dt,
-            reward_mean: iv.reward_sum / iv.steps.max(1) as f64,
-            episode_return: (iv.episodes > 0).then(|| iv.return_sum / iv.episodes as f64),
-            train_error: iv.error_sum / iv.steps.max(1) as f64,
-            critic_loss: s.map(|s| s.critic_loss),
-            actor_loss: s.map(|s| s.actor_loss),
-            alpha: s.map(|s| s.alpha),
-            entropy: s.map(|s| s.entropy),
-            q_mean: s.map(|s| s.q_mean),
-            eval_mean_error: self.st.last_eval.map(|e| e.0),
-            eval_final_error: self.st.last_eval.map(|e| e.1),
-            eval_success: self.st.last_eval.map(|e| e.2),
-            eval_holdable_final_error: self.st.last_eval_holdable.map(|e| e.0),
-            eval_holdable_success: self.st.last_eval_holdable.map(|e| e.1),
-            select_score: self.st.last_select,
-            best_env_steps: self.st.best.map(|b| b.1),
-            invalid_actions: iv.invalid,
-            time_env_s: self.st.times.env,
-            time_transfer_s: self.st.times.transfer,
-            time_actor_s: self.st.times.actor,
-            time_update_s: self.st.times.update,
-            time_eval_s: self.st.times.eval,
-            time_checkpoint_s: self.st.times.checkpoint,
-        };
+        let row = interval_row(&mut self.st, self.learner.updates());
         self.metrics.as_mut().context("metrics log not open")?.write(&row)?;
-        self.st.last_log_wall = self.st.wall_s;
-        self.st.last_log_steps = self.st.env_steps;
-        self.st.last_log_updates = updates;
         Ok(row)
     }
 
@@ -413,85 +323,80 @@ impl Trainer {
 
     /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
     pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
-        let total = self.cfg.train.total_env_steps;
-        progress.start(total, self.st.env_steps);
-        let start = Instant::now();
-        let wall0 = self.st.wall_s;
-        let max_wall = self.cfg.train.max_wall_s;
-        while self.st.env_steps < total && !self.st.stopped_early {
-            self.iterate()?;
-            self.st.wall_s = wall0 + start.elapsed().as_secs_f64();
-            if self.st.env_steps >= self.st.next_eval {
-                while self.st.next_eval <= self.st.env_steps {
-                    self.st.next_eval += self.cfg.train.eval_interval;
-                }
-                let r = self.evaluate()?;
-                if self.cfg.train.select_best {
-                    self.select()?;
-                }
-                let tc = &self.cfg.train;
-                if tc.stop_final_error > 0.0
-                    && r.holdable.final_error <= tc.stop_final_error
-                    && r.holdable.success_rate >= tc.stop_success
-                {
-                    // Logged now, so metrics.csv shows the evaluation that ended the run.
-                    self.st.stopped_early = true;
-                    let row = self.log_row()?;
-                    progress.update(self.st.env_steps, &progress_message(&row));
-                }
-            }
-            if self.st.env_steps >= self.st.next_log {
-                while self.st.next_log <= self.st.env_steps {
-                    self.st.next_log += self.cfg.train.log_interval;
-                }
-                let row = self.log_row()?;
-                progress.update(self.st.env_steps, &progress_message(&row));
-            }
-            if self.st.env_steps >= self.st.next_checkpoint {
-                while self.st.next_checkpoint <= self.st.env_steps {
-                    self.st.next_checkpoint += self.cfg.train.checkpoint_interval;
-                }
-                self.checkpoint()?;
-            }
-            if (max_wall > 0.0 && self.st.wall_s >= max_wall) || self.st.stopped_early {
-                break;
-            }
-        }
-        let policy_path = self.dir.join("policy.safetensors");
-        let report = if self.cfg.train.select_best {
-            self.select()?;
-            self.export_policy(&self.dir.join("last_policy.safetensors"))?;
-            let best_path = self.dir.join(BEST_POLICY);
-            let bytes = std::fs::read(&best_path).with_context(|| format!("cannot read {}", best_path.display()))?;
-            write_atomic(&policy_path, &bytes)?;
-            let (actor, _) = Actor::load_exported(&policy_path, &self.device)?;
-            self.evaluate_actor(&actor, false)?
-        } else {
-            self.export_policy(&policy_path)?;
-            self.evaluate()?
-        };
-        self.st.wall_s = wall0 + start.elapsed().as_secs_f64();
-        if self.st.interval.steps > 0 {
-            self.log_row()?;
-        }
-        write_eval_outputs(&self.dir, &report, self)?;
-        self.checkpoint()?;
-        progress.finish(&format!(
-            "eval: final error {:.2} mm, success {:.0}%, mean error {:.2} mm",
-            report.all.final_error * 1e3,
-            report.all.success_rate * 100.0,
-            report.all.mean_error * 1e3
-        ));
-        Ok(RunSummary {
-            dir: self.dir.clone(),
-            env_steps: self.st.env_steps,
-            updates: self.learner.updates(),
-            wall_s: self.st.wall_s,
-            eval: report,
-            times: self.st.times.clone(),
-        })
+        run_loop(self, progress)
     }
 }
+
+impl TrainLoop for Trainer {
+    fn parts(&mut self) -> LoopParts<'_> {
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+    }
+    fn iterate(&mut self) -> Result<()> {
+        Trainer::iterate(self)
+    }
+    fn actor(&self) -> Actor {
+        self.learner.actor().clone()
+    }
+    fn updates(&self) -> u64 {
+        self.learner.updates()
+    }
+    fn export_policy(&self, path: &Path) -> Result<()> {
+        Trainer::export_policy(self, path)
+    }
+    fn log_row(&mut self) -> Result<MetricsRow> {
+        Trainer::log_row(self)
+    }
+    fn checkpoint(&mut self) -> Result<PathBuf> {
+        Trainer::checkpoint(self)
+    }
+}
+
+/// A run of either algorithm (`train.algorithm`), as the command line drives it.
+pub enum AnyTrainer {
+    Sac(Box<Trainer>),
+    Apg(Box<apg::ApgTrainer>),
+}
+
+impl AnyTrainer {
+    /// A new run of `cfg` in `dir` with the trainer its `train.algorithm` names.
+    pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
+        Ok(match cfg.train.algorithm {
+            Algorithm::Sac => Self::Sac(Box::new(Trainer::create(cfg, dir, group)?)),
+            Algorithm::Apg => Self::Apg(Box::new(apg::ApgTrainer::create(cfg, dir, group)?)),
+        })
+    }
+
+    /// Continue the run in `dir` with the trainer its `config.toml` names.
+    pub fn resume(dir: &Path) -> Result<Self> {
+        let cfg = Config::from_file(&dir.join("config.toml"))?;
+        Ok(match cfg.train.algorithm {
+            Algorithm::Sac => Self::Sac(Box::new(Trainer::resume(dir)?)),
+            Algorithm::Apg => Self::Apg(Box::new(apg::ApgTrainer::resume(dir)?)),
+        })
+    }
+
+    pub fn env_steps(&self) -> u64 {
+        match self {
+            Self::Sac(t) => t.env_steps(),
+            Self::Apg(t) => t.env_steps(),
+        }
+    }
+
+    pub fn set_threads(&mut self, threads: usize) -> Result<()> {
+        match self {
+            Self::Sac(t) => t.set_threads(threads),
+            Self::Apg(t) => t.set_threads(threads),
+        }
+    }
+
+    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
+        match self {
+            Self::Sac(t) => t.run(progress),
+            Self::Apg(t) => t.run(progress),
+        }
+    }
+}
+
 
 /// The learning-rate factor at `env_steps` (a pure function of the counters).
 pub fn lr_scale(tc: &crate::config::TrainConfig, env_steps: u64) -> f64 {
@@ -504,40 +409,4 @@ pub fn lr_scale(tc: &crate::config::TrainConfig, env_steps: u64) -> f64 {
     }
 }
 
-fn progress_message(row: &MetricsRow) -> String {
-    let mut m = format!("reward {:.3}", row.reward_mean);
-    if let Some(e) = row.eval_final_error {
-        m.push_str(&format!(" | eval final err {:.1} mm", e * 1e3));
-    }
-    m.push_str(&format!(" | {:.0} upd/s", row.updates_per_s));
-    m
-}
-
-fn write_eval_outputs(dir: &Path, report: &EvalReport, trainer: &Trainer) -> Result<()> {
-    #[derive(Serialize)]
-    struct Out<'a> {
-        #[serde(flatten)]
-        report: &'a EvalReport,
-        env_steps: u64,
-        updates: u64,
-        wall_s: f64,
-        times: &'a StageTimes,
-        /// Env steps of the exported policy (the selected one under `train.select_best`).
-        policy_env_steps: u64,
-    }
-    let out = Out {
-        policy_env_steps: if trainer.cfg.train.select_best {
-            trainer.st.best.map(|b| b.1).unwrap_or(trainer.st.env_steps)
-        } else {
-            trainer.st.env_steps
-        },
-        report,
-        env_steps: trainer.st.env_steps,
-        updates: trainer.learner.updates(),
-        wall_s: trainer.st.wall_s,
-        times: &trainer.st.times,
-    };
-    write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&out)?.as_bytes())?;
-    eval::write_per_step_csv(report, &dir.join("eval_steps.csv"))
-}
 

@@ -1,0 +1,291 @@
+//! Analytic policy gradients (Brax's APG; SHAC without its critic): the deterministic actor is
+//! trained on the exact gradient of the task's mean reward over a rollout of `apg.horizon`
+//! steps, taken by backpropagation through the physics (the step Jacobians of
+//! `env::jacobian`, on the f64 reference) and through the actor (the explicit backward pass of
+//! `sac::Mlp`).
+//!
+//! Where SAC learns a critic of the return and follows it, this follows the return itself: for
+//! a smooth, deterministic, fully known robot the gradient is exact up to the kinks of the step,
+//! and every rollout pair contributes to every parameter. Residual actions around the PD
+//! controller (`task.action = "pd_residual"`) keep the closed loop stable over the horizon, so
+//! the backpropagated gradient neither explodes nor vanishes there.
+//!
+//! - [`rollout_gradient`]: a pure function from (actor, start states, physics) to the rollout's
+//!   mean reward and its gradient;
+//! - [`ApgLearner`]: the actor and its Adam state, one clipped step per rollout; saved and loaded
+//!   bit-exactly for resume.
+use std::path::Path;
+
+use anyhow::{ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use rayon::prelude::*;
+
+use crate::config::{ApgConfig, MatmulPrecision, SacConfig};
+use crate::env::dynamics::{observation, EnvState, Params};
+use crate::env::jacobian::{observation_jacobian, step_derivatives, StepDerivatives, STATE_DIM};
+use crate::env::{ACT_DIM, OBS_DIM};
+use crate::io::tensorfile::{TensorFile, TensorFileWriter};
+use crate::sac::adam::{Adam, AdamConfig};
+use crate::sac::kernels::Kernels;
+use crate::sac::params::StateSource;
+use crate::sac::{Actor, MlpGrads};
+
+/// What one rollout measured.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RolloutStats {
+    /// Weighted mean reward per step over the rollout's live steps (the objective, maximised;
+    /// the weights of `apg.terminal_steps`).
+    pub reward_mean: f64,
+    /// Mean distance to the target over the live steps, with the same weights (m).
+    pub error_mean: f64,
+    /// Environment steps taken (terminated environments stop).
+    pub steps: u64,
+    /// Norm of the gradient before clipping.
+    pub grad_norm: f64,
+    /// Actions that were NaN (replaced by 0).
+    pub invalid_actions: u64,
+}
+
+/// What the backward pass keeps of one step of every environment.
+struct StepRecord {
+    derivs: Vec<Option<StepDerivatives>>,
+    obs_jac: Vec<[[f64; STATE_DIM]; OBS_DIM]>,
+    actions: Vec<[f64; ACT_DIM]>,
+    tape: crate::sac::MlpTape,
+    /// The step's weight in the objective.
+    weight: f64,
+}
+
+/// Weight of step `t`'s reward: 1, and `1 + apg.terminal_steps` for the horizon's last step,
+/// whose state stands for the rest of the episode (exact for a robot at rest there).
+fn step_weight(t: usize, cfg: &ApgConfig) -> f64 {
+    if t + 1 == cfg.horizon {
+        1.0 + cfg.terminal_steps as f64
+    } else {
+        1.0
+    }
+}
+
+/// The mean reward of `apg.horizon` steps of the deterministic `actor` from each of `starts`
+/// (the last step's reward counted `1 + apg.terminal_steps` times), and its gradient with
+/// respect to the actor's parameters (order of `Mlp::params`).
+///
+/// Forward: `u = tanh(mean(obs(x)))`, `x' = step(x, u)`. Backward, with `lambda = dJ/dx'`:
+/// `dJ/du = dr/du + lambda J_u`, `dJ/dx = dr/dx + lambda J_x + (dJ/dobs) dobs/dx`, where
+/// `dJ/dobs` and the parameter gradient come from the actor's backward pass at that step;
+/// `apg.grad_discount` multiplies `lambda` at every step back. An
+/// environment that terminates (the free workspace) contributes nothing after it. The
+/// per-environment physics runs on `pool`.
+pub fn rollout_gradient(
+    actor: &Actor,
+    starts: &[EnvState],
+    prm: &Params,
+    cfg: &ApgConfig,
+    pool: &rayon::ThreadPool,
+) -> Result<(RolloutStats, MlpGrads)> {
+    let (horizon, grad_discount) = (cfg.horizon, cfg.grad_discount);
+    let n = starts.len();
+    ensure!(n > 0 && horizon > 0, "a rollout needs at least one environment and one step");
+    let mlp = actor.mlp();
+    ensure!(mlp.precision() == MatmulPrecision::F32, "analytic gradients need the f32 actor");
+    let device = mlp.device().clone();
+    let mut states = starts.to_vec();
+    let mut alive = vec![true; n];
+    let mut records = Vec::with_capacity(horizon);
+    let (mut reward_sum, mut error_sum, mut live_steps, mut invalid) = (0.0, 0.0, 0u64, 0u64);
+    // Steps' weights in the objective, summed over the live ones.
+    let mut total_weight = 0.0;
+    for t in 0..horizon {
+        let weight = step_weight(t, cfg);
+        let obs: Vec<f32> = states
+            .iter()
+            .flat_map(|s| observation(s.p, s.v, s.a, s.target, prm).map(|o| o as f32))
+            .collect();
+        let (head, tape) = mlp.forward_taped(&Tensor::from_vec(obs, (n, OBS_DIM), &device)?)?;
+        let mean = head.squeeze(0)?.narrow(1, 0, ACT_DIM)?.to_vec2::<f32>()?;
+        let actions: Vec<[f64; ACT_DIM]> = mean.iter().map(|m| [f64::from(m[0]).tanh(), f64::from(m[1]).tanh()]).collect();
+        let (derivs, obs_jac): (Vec<_>, Vec<_>) = pool.install(|| {
+            states
+                .par_iter()
+                .zip(&actions)
+                .zip(&alive)
+                .map(|((s, u), &live)| (live.then(|| step_derivatives(s, *u, prm)), observation_jacobian(s, prm)))
+                .unzip()
+        });
+        for (i, d) in derivs.iter().enumerate() {
+            if let Some(d) = d {
+                states[i] = d.next;
+                reward_sum += weight * d.result.reward;
+                error_sum += weight * d.result.error;
+                total_weight += weight;
+                live_steps += 1;
+                invalid += d.result.invalid_action as u64;
+                if d.result.terminated {
+                    alive[i] = false;
+                }
+            }
+        }
+        records.push(StepRecord { derivs, obs_jac, actions, tape, weight });
+    }
+    ensure!(live_steps > 0, "no environment took a step");
+    // J = sum weight_t r_t / sum weight_t: the reward derivatives of step t carry w weight_t.
+    let w = 1.0 / total_weight;
+    let mut lambda = vec![[0.0f64; STATE_DIM]; n];
+    let mut grads: Option<MlpGrads> = None;
+    let out_dim = 2 * ACT_DIM;
+    for rec in records.iter().rev() {
+        let mut d_head = vec![0.0f32; n * out_dim];
+        let mut carried = vec![[0.0f64; STATE_DIM]; n];
+        for i in 0..n {
+            let Some(d) = &rec.derivs[i] else { continue };
+            let l = lambda[i].map(|x| x * grad_discount);
+            for j in 0..ACT_DIM {
+                let mut g = w * rec.weight * d.dreward_daction[j];
+                for (k, lk) in l.iter().enumerate() {
+                    g += lk * d.dnext_daction[k][j];
+                }
+                let u = rec.actions[i][j];
+                d_head[i * out_dim + j] = (g * (1.0 - u * u)) as f32;
+            }
+            for j in 0..STATE_DIM {
+                let mut g = w * rec.weight * d.dreward_dstate[j];
+                for (k, lk) in l.iter().enumerate() {
+                    g += lk * d.dnext_dstate[k][j];
+                }
+                carried[i][j] = g;
+            }
+        }
+        let d_out = Tensor::from_vec(d_head, (1, n, out_dim), &device)?;
+        let (g, d_obs) = mlp.backward(&rec.tape, &d_out, true, Some(0..OBS_DIM))?;
+        let g = g.context("the actor's backward pass gave no parameter gradient")?;
+        grads = Some(match grads {
+            None => g,
+            Some(acc) => acc.add(&g, mlp.kernels)?,
+        });
+        let d_obs = d_obs.context("the actor's backward pass gave no input gradient")?.squeeze(0)?.to_vec2::<f32>()?;
+        for i in 0..n {
+            if rec.derivs[i].is_none() {
+                continue;
+            }
+            for j in 0..STATE_DIM {
+                let mut g = carried[i][j];
+                for (k, dk) in d_obs[i].iter().enumerate() {
+                    g += f64::from(*dk) * rec.obs_jac[i][k][j];
+                }
+                carried[i][j] = g;
+            }
+        }
+        lambda = carried;
+    }
+    let grads = grads.context("empty rollout")?;
+    let stats = RolloutStats {
+        reward_mean: reward_sum * w,
+        error_mean: error_sum * w,
+        steps: live_steps,
+        grad_norm: global_norm(&grads.flat())?,
+        invalid_actions: invalid,
+    };
+    Ok((stats, grads))
+}
+
+/// `sqrt(sum of squares)` over every tensor.
+pub fn global_norm(ts: &[Tensor]) -> Result<f64> {
+    let mut s = 0.0f64;
+    for t in ts {
+        s += f64::from(t.sqr()?.sum_all()?.to_scalar::<f32>()?);
+    }
+    Ok(s.sqrt())
+}
+
+/// The actor and its optimizer.
+pub struct ApgLearner {
+    actor: Actor,
+    adam: Adam,
+    cfg: ApgConfig,
+    iterations: u64,
+    lr_scale: f64,
+}
+
+/// Names in the learner file (`apg.safetensors`).
+const ITERATIONS: &str = "apg.iterations";
+const ADAM_STEP: &str = "apg.adam.step";
+
+impl ApgLearner {
+    /// A fresh actor of `sac`'s shape (seeded like SAC's: `Learner::new` draws from the same
+    /// stream), Adam at `apg.lr`.
+    pub fn new(sac: &SacConfig, apg: &ApgConfig, device: &Device, seed: u64) -> Result<Self> {
+        let src = StateSource::Fresh { seed, aliases: Vec::new() };
+        Self::build(sac, apg, device, &src)
+    }
+
+    fn build(sac: &SacConfig, apg: &ApgConfig, device: &Device, src: &StateSource) -> Result<Self> {
+        let kernels = Kernels::for_device(device, sac.generic_kernels);
+        let vb = src.var_builder(device);
+        let mut actor_cfg = sac.clone();
+        actor_cfg.matmul = MatmulPrecision::F32;
+        let actor = Actor::new(&vb.pp("actor"), OBS_DIM, ACT_DIM, &actor_cfg, kernels)?;
+        let params = actor.mlp().params();
+        let adam_cfg = AdamConfig { lr: apg.lr, beta1: sac.adam_beta1, beta2: sac.adam_beta2, eps: sac.adam_eps };
+        let mut adam = Adam::new(adam_cfg, &params, kernels)?;
+        let am = vb.pp("adam");
+        for (i, p) in params.iter().enumerate() {
+            adam.m[i] = am.get_with_hints(p.dims(), &format!("m{i}"), candle_nn::Init::Const(0.0))?;
+            adam.v[i] = am.get_with_hints(p.dims(), &format!("v{i}"), candle_nn::Init::Const(0.0))?;
+        }
+        adam.step = src.counter(ADAM_STEP)?;
+        Ok(Self { actor, adam, cfg: apg.clone(), iterations: src.counter(ITERATIONS)?, lr_scale: 1.0 })
+    }
+
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// Iterations (Adam steps) so far.
+    pub fn iterations(&self) -> u64 {
+        self.iterations
+    }
+
+    /// Multiply `apg.lr` by `s` from the next step on (`train.lr_schedule`).
+    pub fn set_lr_scale(&mut self, s: f64) {
+        self.lr_scale = s;
+    }
+
+    /// One rollout from `starts`, one Adam step on its clipped gradient (not taken if the
+    /// gradient is not finite: the error says so and the learner is unchanged).
+    pub fn update(&mut self, starts: &[EnvState], prm: &Params, pool: &rayon::ThreadPool) -> Result<RolloutStats> {
+        let (stats, grads) = rollout_gradient(&self.actor, starts, prm, &self.cfg, pool)?;
+        ensure!(stats.grad_norm.is_finite(), "the gradient is not finite (norm {})", stats.grad_norm);
+        // Ascent on the reward: Adam minimises, so it gets -grad, scaled to at most grad_clip.
+        let clip = self.cfg.grad_clip;
+        let scale = if clip > 0.0 && stats.grad_norm > clip { clip / stats.grad_norm } else { 1.0 };
+        let g: Vec<Tensor> = grads.flat().iter().map(|t| t.affine(-scale, 0.0)).collect::<Result<_, _>>()?;
+        self.adam.cfg.lr = self.cfg.lr * self.lr_scale;
+        let step = self.adam.propose(&self.actor.mlp().params(), &g)?;
+        let params = self.adam.commit(step);
+        self.actor.mlp.set_params(params)?;
+        self.iterations += 1;
+        Ok(stats)
+    }
+
+    /// Everything the learner is, bit-exactly (resume).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut w = TensorFileWriter::default();
+        for (i, p) in self.actor.mlp().params().iter().enumerate() {
+            let (l, kind) = (i / 2, if i % 2 == 0 { "weight" } else { "bias" });
+            w.f32(&format!("actor.fc{l}.{kind}"), p)?;
+        }
+        for (i, (m, v)) in self.adam.m.iter().zip(&self.adam.v).enumerate() {
+            w.f32(&format!("adam.m{i}"), m)?;
+            w.f32(&format!("adam.v{i}"), v)?;
+        }
+        w.u64s(ITERATIONS, &[self.iterations]);
+        w.u64s(ADAM_STEP, &[self.adam.step]);
+        w.write(path, None)
+    }
+
+    /// A learner saved by [`ApgLearner::save`], for `sac`'s actor shape and `apg`.
+    pub fn load(path: &Path, sac: &SacConfig, apg: &ApgConfig, device: &Device) -> Result<Self> {
+        let f = TensorFile::read(path)?;
+        Self::build(sac, apg, device, &StateSource::File(&f)).with_context(|| format!("cannot load {}", path.display()))
+    }
+}

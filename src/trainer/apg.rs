@@ -1,0 +1,202 @@
+//! The training loop of `train.algorithm = "apg"`: fresh start/target pairs -> one rollout of
+//! the actor through the differentiated physics -> one Adam step, with the SAC loop's
+//! evaluations, selection of the best policy, metrics, checkpoints and export. Learning lives in
+//! `apg`; this only orders the steps.
+//!
+//! The rollout pairs of iteration k are drawn by the counter-based reset RNG (`env::rng`) with
+//! `train.seed`, environment i, episode k: a resumed run draws the same pairs without any
+//! generator state.
+use super::state::TrainerState;
+use super::run_loop::{interval_row, restore_best_policy, run_loop, Evaluation, LoopParts, TrainLoop};
+use super::{checkpoint, lr_scale, Progress, RunSummary};
+use super::{BEST_POLICY, KEEP_CHECKPOINTS};
+use crate::apg::ApgLearner;
+use crate::config::Config;
+use crate::env::dynamics::Params;
+use crate::env::rng;
+use crate::io::write_atomic;
+use crate::metrics::{MetricsLog, MetricsRow};
+use crate::sac::Actor;
+use anyhow::{Context, Result};
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The learner's file in a checkpoint.
+const LEARNER_FILE: &str = "apg.safetensors";
+
+pub struct ApgTrainer {
+    cfg: Config,
+    dir: PathBuf,
+    device: Device,
+    /// The physics of the rollouts.
+    prm: Params,
+    evals: Evaluation,
+    learner: ApgLearner,
+    pool: rayon::ThreadPool,
+    st: TrainerState,
+    metrics: Option<MetricsLog>,
+    /// Mean reward (the objective) and gradient norm of the last rollout, for the metrics log.
+    last_objective: Option<(f64, f64)>,
+}
+
+fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(super::learner_threads(threads))
+        .build()
+        .context("cannot start the rollout threads")
+}
+
+impl ApgTrainer {
+    /// A new run (see `Trainer::create`: `config.toml` and `run.json` once assembled).
+    pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
+        if dir.join("config.toml").exists() {
+            anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
+        }
+        let device = crate::device::open(cfg.train.device)?;
+        let learner = ApgLearner::new(&cfg.sac, &cfg.apg, &device, cfg.train.seed)?;
+        let mut t = Self::assemble(cfg.clone(), dir, device, learner, TrainerState::fresh(cfg))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
+        write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+        let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
+        write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
+        t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(0))?);
+        Ok(t)
+    }
+
+    /// Continue the run in `dir` from its newest checkpoint that loads.
+    pub fn resume(dir: &Path) -> Result<Self> {
+        let cfg = Config::from_file(&dir.join("config.toml"))?;
+        let device = crate::device::open(cfg.train.device)?;
+        let mut last_err = None;
+        for ckpt in checkpoint::checkpoints_newest_first(dir)? {
+            let load = || -> Result<Self> {
+                let path = ckpt.join("trainer.json");
+                let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+                let st: TrainerState = serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+                let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.sac, &cfg.apg, &device)?;
+                Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
+            };
+            match load() {
+                Ok(mut t) => {
+                    if let Some(e) = &last_err {
+                        eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
+                    }
+                    restore_best_policy(dir, &ckpt)?;
+                    t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(t.st.env_steps))?);
+                    return Ok(t);
+                }
+                Err(e) => last_err = Some(e.context(format!("checkpoint {}", ckpt.display()))),
+            }
+        }
+        Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
+    }
+
+    fn assemble(cfg: Config, dir: &Path, device: Device, learner: ApgLearner, st: TrainerState) -> Result<Self> {
+        Ok(Self {
+            prm: Params::from_config(&cfg),
+            evals: Evaluation::new(&cfg)?,
+            pool: thread_pool(cfg.train.threads)?,
+            cfg,
+            dir: dir.to_path_buf(),
+            device,
+            learner,
+            st,
+            metrics: None,
+            last_objective: None,
+        })
+    }
+
+    pub fn env_steps(&self) -> u64 {
+        self.st.env_steps
+    }
+
+    /// Spread the rollouts' physics over `threads` threads from now on.
+    pub fn set_threads(&mut self, threads: usize) -> Result<()> {
+        self.cfg.train.threads = threads;
+        self.pool = thread_pool(threads)?;
+        Ok(())
+    }
+
+    /// One iteration: fresh pairs, one rollout, one Adam step.
+    fn iterate(&mut self) -> Result<()> {
+        let t0 = Instant::now();
+        let n = self.cfg.train.num_envs;
+        let episode = u32::try_from(self.st.iterations).context("more iterations than the reset RNG's episodes")?;
+        let starts: Vec<_> = (0..n as u32).map(|i| rng::reset_state(self.cfg.train.seed, i, episode, &self.prm)).collect();
+        self.learner.set_lr_scale(lr_scale(&self.cfg.train, self.st.env_steps));
+        let stats = self
+            .learner
+            .update(&starts, &self.prm, &self.pool)
+            .with_context(|| format!("iteration {} at env step {}", self.st.iterations + 1, self.st.env_steps))?;
+        let iv = &mut self.st.interval;
+        iv.reward_sum += stats.reward_mean * stats.steps as f64;
+        iv.error_sum += stats.error_mean * stats.steps as f64;
+        iv.steps += stats.steps;
+        iv.invalid += stats.invalid_actions;
+        self.last_objective = Some((stats.reward_mean, stats.grad_norm));
+        self.st.env_steps += stats.steps;
+        self.st.iterations += 1;
+        self.st.times.update += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    fn log_row(&mut self) -> Result<MetricsRow> {
+        let mut row = interval_row(&mut self.st, self.learner.iterations());
+        // The actor's loss is the negated objective; SAC's other columns have no meaning here.
+        row.actor_loss = self.last_objective.map(|(r, _)| -r);
+        row.grad_norm = self.last_objective.map(|(_, g)| g);
+        self.metrics.as_mut().context("metrics log not open")?.write(&row)?;
+        Ok(row)
+    }
+
+    pub fn export_policy(&self, path: &Path) -> Result<()> {
+        self.learner.actor().export(path, crate::policy::metadata(&self.cfg))
+    }
+
+    pub fn checkpoint(&mut self) -> Result<PathBuf> {
+        let t = Instant::now();
+        let state_json = serde_json::to_vec_pretty(&self.st)?;
+        let learner = &self.learner;
+        let best = self.dir.join(BEST_POLICY);
+        let dir = checkpoint::save_checkpoint(&self.dir, self.st.env_steps, KEEP_CHECKPOINTS, |tmp| {
+            learner.save(&tmp.join(LEARNER_FILE))?;
+            write_atomic(&tmp.join("trainer.json"), &state_json)?;
+            if best.exists() {
+                std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
+            }
+            Ok(())
+        })?;
+        self.st.times.checkpoint += t.elapsed().as_secs_f64();
+        Ok(dir)
+    }
+
+    /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
+    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
+        run_loop(self, progress)
+    }
+}
+
+impl TrainLoop for ApgTrainer {
+    fn parts(&mut self) -> LoopParts<'_> {
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+    }
+    fn iterate(&mut self) -> Result<()> {
+        ApgTrainer::iterate(self)
+    }
+    fn actor(&self) -> Actor {
+        self.learner.actor().clone()
+    }
+    fn updates(&self) -> u64 {
+        self.learner.iterations()
+    }
+    fn export_policy(&self, path: &Path) -> Result<()> {
+        ApgTrainer::export_policy(self, path)
+    }
+    fn log_row(&mut self) -> Result<MetricsRow> {
+        ApgTrainer::log_row(self)
+    }
+    fn checkpoint(&mut self) -> Result<PathBuf> {
+        ApgTrainer::checkpoint(self)
+    }
+}

@@ -1,0 +1,297 @@
+//! The loop both trainers run ([`run_loop`] over [`TrainLoop`]): evaluations on the fixed set,
+//! selection of the best policy, the metrics log, checkpoints, and the final export and
+//! evaluation. SAC's `Trainer` and APG's `ApgTrainer` supply only what one iteration does and what
+//! their checkpoints hold.
+use super::state::{StageTimes, TrainerState};
+use super::{Progress, RunSummary, BEST_POLICY};
+use crate::config::Config;
+use crate::env::{self, BatchedEnv};
+use crate::eval::{self, Driver, EvalReport, EvalSet};
+use crate::io::write_atomic;
+use crate::metrics::MetricsRow;
+use crate::sac::Actor;
+use anyhow::{Context, Result};
+use candle_core::Device;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The evaluation set and, with `train.select_best`, the selection set, each with its env.
+pub(crate) struct Evaluation {
+    eval_set: EvalSet,
+    eval_env: Box<dyn BatchedEnv>,
+    select: Option<(EvalSet, Box<dyn BatchedEnv>)>,
+}
+
+impl Evaluation {
+    pub(crate) fn new(cfg: &Config) -> Result<Self> {
+        let eval_set = EvalSet::from_config(cfg, cfg.eval.episodes, cfg.eval.seed);
+        let eval_env = env::make_env(cfg, cfg.eval_backend(), eval_set.len())?;
+        let select = if cfg.train.select_best {
+            let set = EvalSet::from_config(cfg, cfg.eval.select_episodes, cfg.eval.seed.wrapping_add(1));
+            let env = env::make_env(cfg, cfg.eval_backend(), set.len())?;
+            Some((set, env))
+        } else {
+            None
+        };
+        Ok(Self { eval_set, eval_env, select })
+    }
+
+    /// Evaluate `actor` on the evaluation set (`selection = false`) or the selection set,
+    /// recording the time and (evaluation set) the figures the metrics log shows in `st`.
+    pub(crate) fn evaluate(&mut self, cfg: &Config, actor: &Actor, device: &Device, selection: bool, st: &mut TrainerState) -> Result<EvalReport> {
+        let t = Instant::now();
+        let driver = Driver::Policy { actor, device };
+        let (set, env) = match (&mut self.select, selection) {
+            (Some((set, env)), true) => (&*set, env.as_mut()),
+            (None, true) => anyhow::bail!("no selection set (train.select_best is off)"),
+            (_, false) => (&self.eval_set, self.eval_env.as_mut()),
+        };
+        let report = eval::evaluate(cfg, env, &driver, set)?;
+        st.times.eval += t.elapsed().as_secs_f64();
+        if !selection {
+            st.last_eval = Some((report.all.mean_error, report.all.final_error, report.all.success_rate));
+            st.last_eval_holdable = Some((report.holdable.final_error, report.holdable.success_rate));
+        }
+        Ok(report)
+    }
+
+    /// Score `actor` on the selection set; true if it is the best so far (recorded in `st`),
+    /// which the caller then exports as the best policy.
+    pub(crate) fn select(&mut self, cfg: &Config, actor: &Actor, device: &Device, st: &mut TrainerState) -> Result<bool> {
+        let r = self.evaluate(cfg, actor, device, true, st)?;
+        let score = r.holdable.final_error + r.all.mean_error;
+        st.last_select = Some(score);
+        let best = score.is_finite() && st.best.is_none_or(|(b, _)| score < b);
+        if best {
+            st.best = Some((score, st.env_steps));
+        }
+        Ok(best)
+    }
+}
+
+/// What [`run_loop`] borrows of a trainer at once.
+pub(crate) struct LoopParts<'a> {
+    pub(crate) cfg: &'a Config,
+    pub(crate) dir: &'a Path,
+    pub(crate) device: &'a Device,
+    pub(crate) evals: &'a mut Evaluation,
+    pub(crate) st: &'a mut TrainerState,
+}
+
+/// A trainer as the training loop drives it: SAC's [`super::Trainer`] and APG's [`super::apg::ApgTrainer`]
+/// differ in what one iteration does and what a checkpoint holds; the loop around them, its
+/// evaluations, selection, logs and final export, is [`run_loop`] for both.
+pub(crate) trait TrainLoop {
+    fn parts(&mut self) -> LoopParts<'_>;
+    /// One iteration: env steps and learning, counted in the state.
+    fn iterate(&mut self) -> Result<()>;
+    /// The current deterministic policy.
+    fn actor(&self) -> Actor;
+    /// Gradient updates so far.
+    fn updates(&self) -> u64;
+    fn export_policy(&self, path: &Path) -> Result<()>;
+    /// Write the metrics row of the interval that ends now.
+    fn log_row(&mut self) -> Result<MetricsRow>;
+    fn checkpoint(&mut self) -> Result<PathBuf>;
+}
+
+/// Evaluate `actor` on the evaluation set (`selection = false`) or the selection set.
+pub(crate) fn evaluate_actor(t: &mut dyn TrainLoop, actor: &Actor, selection: bool) -> Result<EvalReport> {
+    let p = t.parts();
+    p.evals.evaluate(p.cfg, actor, p.device, selection, p.st)
+}
+
+/// Score the current policy on the selection set; keep it if it is the best so far.
+pub(crate) fn select(t: &mut dyn TrainLoop) -> Result<()> {
+    let actor = t.actor();
+    let p = t.parts();
+    let best_path = p.dir.join(BEST_POLICY);
+    if p.evals.select(p.cfg, &actor, p.device, p.st)? {
+        t.export_policy(&best_path)?;
+    }
+    Ok(())
+}
+
+/// Train until `train.total_env_steps` (or `train.max_wall_s`, or `train.stop_final_error`),
+/// then evaluate and export (the selected policy under `train.select_best`).
+pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Result<RunSummary> {
+    let (cfg, dir, device) = {
+        let p = t.parts();
+        (p.cfg.clone(), p.dir.to_path_buf(), p.device.clone())
+    };
+    let tc = &cfg.train;
+    progress.start(tc.total_env_steps, t.parts().st.env_steps);
+    let start = Instant::now();
+    let wall0 = t.parts().st.wall_s;
+    loop {
+        {
+            let st = t.parts().st;
+            if st.env_steps >= tc.total_env_steps || st.stopped_early {
+                break;
+            }
+        }
+        t.iterate()?;
+        let st = t.parts().st;
+        st.wall_s = wall0 + start.elapsed().as_secs_f64();
+        let env_steps = st.env_steps;
+        if env_steps >= st.next_eval {
+            while st.next_eval <= env_steps {
+                st.next_eval += tc.eval_interval;
+            }
+            let actor = t.actor();
+            let r = evaluate_actor(t, &actor, false)?;
+            if tc.select_best {
+                select(t)?;
+            }
+            if tc.stop_final_error > 0.0 && r.holdable.final_error <= tc.stop_final_error && r.holdable.success_rate >= tc.stop_success {
+                // Logged now, so metrics.csv shows the evaluation that ended the run.
+                t.parts().st.stopped_early = true;
+                let row = t.log_row()?;
+                progress.update(env_steps, &progress_message(&row));
+            }
+        }
+        let st = t.parts().st;
+        if env_steps >= st.next_log {
+            while st.next_log <= env_steps {
+                st.next_log += tc.log_interval;
+            }
+            let row = t.log_row()?;
+            progress.update(env_steps, &progress_message(&row));
+        }
+        let st = t.parts().st;
+        if env_steps >= st.next_checkpoint {
+            while st.next_checkpoint <= env_steps {
+                st.next_checkpoint += tc.checkpoint_interval;
+            }
+            t.checkpoint()?;
+        }
+        let st = t.parts().st;
+        if (tc.max_wall_s > 0.0 && st.wall_s >= tc.max_wall_s) || st.stopped_early {
+            break;
+        }
+    }
+    let policy_path = dir.join("policy.safetensors");
+    let report = if tc.select_best {
+        select(t)?;
+        t.export_policy(&dir.join("last_policy.safetensors"))?;
+        let best_path = dir.join(BEST_POLICY);
+        let bytes = std::fs::read(&best_path).with_context(|| format!("cannot read {}", best_path.display()))?;
+        write_atomic(&policy_path, &bytes)?;
+        let (actor, _) = Actor::load_exported(&policy_path, &device)?;
+        evaluate_actor(t, &actor, false)?
+    } else {
+        t.export_policy(&policy_path)?;
+        let actor = t.actor();
+        evaluate_actor(t, &actor, false)?
+    };
+    let st = t.parts().st;
+    st.wall_s = wall0 + start.elapsed().as_secs_f64();
+    if st.interval.steps > 0 {
+        t.log_row()?;
+    }
+    let updates = t.updates();
+    let st = t.parts().st;
+    let policy_env_steps = if tc.select_best { st.best.map(|b| b.1) } else { None };
+    write_eval_outputs(&dir, &report, st, updates, policy_env_steps)?;
+    t.checkpoint()?;
+    progress.finish(&format!(
+        "eval: final error {:.2} mm, success {:.0}%, mean error {:.2} mm",
+        report.all.final_error * 1e3,
+        report.all.success_rate * 100.0,
+        report.all.mean_error * 1e3
+    ));
+    let st = t.parts().st;
+    Ok(RunSummary { dir, env_steps: st.env_steps, updates, wall_s: st.wall_s, eval: report, times: st.times.clone() })
+}
+
+/// The best policy of a resumed run is the one its checkpoint holds (a newer file was written
+/// after the checkpoint by the run that crashed).
+pub(crate) fn restore_best_policy(dir: &Path, ckpt: &Path) -> Result<()> {
+    let in_ckpt = ckpt.join(BEST_POLICY);
+    let here = dir.join(BEST_POLICY);
+    if in_ckpt.exists() {
+        let bytes = std::fs::read(&in_ckpt).with_context(|| format!("cannot read {}", in_ckpt.display()))?;
+        write_atomic(&here, &bytes)?;
+    } else if here.exists() {
+        std::fs::remove_file(&here).with_context(|| format!("cannot remove {}", here.display()))?;
+    }
+    Ok(())
+}
+
+/// The metrics row of the log interval that ends now (its accumulators are reset), with the
+/// last update's statistics and the last evaluation's figures.
+pub(crate) fn interval_row(st: &mut TrainerState, updates: u64) -> MetricsRow {
+        let iv = std::mem::take(&mut st.interval);
+        let dt = (st.wall_s - st.last_log_wall).max(1e-9);
+        let s = st.last_stats;
+        let row = MetricsRow {
+            env_steps: st.env_steps,
+            updates,
+            wall_s: st.wall_s,
+            env_steps_per_s: (st.env_steps - st.last_log_steps) as f64 / dt,
+            updates_per_s: (updates - st.last_log_updates) as f64 / dt,
+            reward_mean: iv.reward_sum / iv.steps.max(1) as f64,
+            episode_return: (iv.episodes > 0).then(|| iv.return_sum / iv.episodes as f64),
+            train_error: iv.error_sum / iv.steps.max(1) as f64,
+            critic_loss: s.map(|s| s.critic_loss),
+            actor_loss: s.map(|s| s.actor_loss),
+            alpha: s.map(|s| s.alpha),
+            entropy: s.map(|s| s.entropy),
+            q_mean: s.map(|s| s.q_mean),
+            eval_mean_error: st.last_eval.map(|e| e.0),
+            eval_final_error: st.last_eval.map(|e| e.1),
+            eval_success: st.last_eval.map(|e| e.2),
+            eval_holdable_final_error: st.last_eval_holdable.map(|e| e.0),
+            eval_holdable_success: st.last_eval_holdable.map(|e| e.1),
+            select_score: st.last_select,
+            best_env_steps: st.best.map(|b| b.1),
+            invalid_actions: iv.invalid,
+            time_env_s: st.times.env,
+            time_transfer_s: st.times.transfer,
+            time_actor_s: st.times.actor,
+            time_update_s: st.times.update,
+            time_eval_s: st.times.eval,
+            time_checkpoint_s: st.times.checkpoint,
+            grad_norm: None,
+        };
+        st.last_log_wall = st.wall_s;
+        st.last_log_steps = st.env_steps;
+        st.last_log_updates = updates;
+        row
+}
+
+pub(crate) fn progress_message(row: &MetricsRow) -> String {
+    let mut m = format!("reward {:.3}", row.reward_mean);
+    if let Some(e) = row.eval_final_error {
+        m.push_str(&format!(" | eval final err {:.1} mm", e * 1e3));
+    }
+    m.push_str(&format!(" | {:.0} upd/s", row.updates_per_s));
+    m
+}
+
+/// `eval.json` and `eval_steps.csv` of a finished run; `policy_env_steps`: when the exported
+/// (selected) policy was taken, None for the last one.
+pub(crate) fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, updates: u64, policy_env_steps: Option<u64>) -> Result<()> {
+    #[derive(Serialize)]
+    struct Out<'a> {
+        #[serde(flatten)]
+        report: &'a EvalReport,
+        env_steps: u64,
+        updates: u64,
+        wall_s: f64,
+        times: &'a StageTimes,
+        /// Env steps of the exported policy (the selected one under `train.select_best`).
+        policy_env_steps: u64,
+    }
+    let out = Out {
+        policy_env_steps: policy_env_steps.unwrap_or(st.env_steps),
+        report,
+        env_steps: st.env_steps,
+        updates,
+        wall_s: st.wall_s,
+        times: &st.times,
+    };
+    write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&out)?.as_bytes())?;
+    eval::write_per_step_csv(report, &dir.join("eval_steps.csv"))
+}

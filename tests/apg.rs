@@ -1,0 +1,191 @@
+//! Analytic policy gradients: the step Jacobian against the closed form of the paper's Euler
+//! step, the rollout gradient against finite differences of the rollout itself, the learner's
+//! save/load round trip, and learning (the objective improves on fixed pairs).
+use candle_core::{Device, Tensor};
+use cspr::apg::{rollout_gradient, ApgLearner};
+use cspr::config::{ActionMode, Activation, ApgConfig, Config, Integrator, Observation};
+use cspr::env::dynamics::{cable_units, EnvState, Params, V2};
+use cspr::env::jacobian::{observation_jacobian, step_derivatives};
+use cspr::sac::Actor;
+
+fn pool() -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap()
+}
+
+fn state(p: [f64; 2], v: [f64; 2], target: [f64; 2], prm: &Params) -> EnvState {
+    EnvState { p: V2::from(p), v: V2::from(v), a: prm.gravity, target: V2::from(target), step: 0, episode: 0 }
+}
+
+/// Under the Euler step with absolute tensions t = t_scale (u + 1) away from the walls,
+/// p' = p + v dt + a dt^2 / 2, v' = v + a dt, a = (e1 t1 + e2 t2) / m + g: the velocity and
+/// action columns are known in closed form.
+#[test]
+fn step_jacobian_matches_the_euler_step_in_closed_form() {
+    let mut cfg = Config::default();
+    cfg.task.integrator = Integrator::Euler;
+    cfg.task.action = ActionMode::Absolute;
+    let prm = Params::from_config(&cfg);
+    let s = state([0.6, 0.1], [0.3, -0.2], [0.5, 0.0], &prm);
+    let u = [0.1, -0.2];
+    let d = step_derivatives(&s, u, &prm);
+    let dt = prm.dt;
+    // d p' / d v = dt I, d v' / d v = I.
+    for (i, j, want) in [(0, 2, dt), (1, 3, dt), (0, 3, 0.0), (2, 2, 1.0), (3, 3, 1.0), (2, 3, 0.0)] {
+        assert!((d.dnext_dstate[i][j] - want).abs() < 1e-8, "d x'[{i}] / d x[{j}] = {}, want {want}", d.dnext_dstate[i][j]);
+    }
+    // d v' / d u_k = e_k t_scale dt / m, d p' / d u_k = e_k t_scale dt^2 / (2 m).
+    let e = cable_units(s.p, &prm);
+    for k in 0..2 {
+        for c in 0..2 {
+            let dv = e[k][c] * prm.t_scale * dt / prm.mass;
+            let dp = dv * 0.5 * dt;
+            assert!((d.dnext_daction[2 + c][k] - dv).abs() < 1e-8, "d v'[{c}] / d u[{k}]");
+            assert!((d.dnext_daction[c][k] - dp).abs() < 1e-10, "d p'[{c}] / d u[{k}]");
+        }
+    }
+    // r3 = k3 / (1 + k4 eps): d r / d u through eps' only.
+    let mut next = s;
+    cspr::env::action::step(&mut next, u, &prm);
+    let eps = (next.target - next.p).norm();
+    let dr_deps = -prm.k[2] * prm.k[3] / (1.0 + prm.k[3] * eps).powi(2);
+    let unit = (next.p - next.target) / eps;
+    for k in 0..2 {
+        let want = dr_deps * (unit.x * d.dnext_daction[0][k] + unit.y * d.dnext_daction[1][k]);
+        assert!((d.dreward_daction[k] - want).abs() < 1e-8, "d r / d u[{k}] = {}, want {want}", d.dreward_daction[k]);
+    }
+    // The relative observation: d (s (target - p)) / d p = -s I, d (a / |g|) / d a = I / |g|.
+    cfg.task.observation = Observation::Relative;
+    cfg.task.obs_error_scale = 30.0;
+    let prm = Params::from_config(&cfg);
+    let j = observation_jacobian(&s, &prm);
+    assert!((j[0][0] + 30.0).abs() < 1e-8 && j[0][1].abs() < 1e-8 && (j[1][1] + 30.0).abs() < 1e-8);
+    assert!((j[4][4] - 1.0 / 9.81).abs() < 1e-9 && (j[2][2] - 1.0).abs() < 1e-9 && j[6][0].abs() < 1e-9);
+}
+
+/// The residual-PD task of `configs/residual-pd.toml` without its kinks (no tension-rate
+/// penalty, r1's |.| away from zero), on short moves where no tension saturates.
+fn smooth_task() -> Config {
+    let mut cfg = Config::default();
+    cfg.task.action = ActionMode::PdResidual;
+    cfg.task.observation = Observation::Relative;
+    cfg.task.obs_error_scale = 30.0;
+    cfg.task.residual_scale = 0.2;
+    cfg.task.residual_fade = 0.02;
+    cfg.task.reward = cspr::config::Reward::R1;
+    cfg.control.omega_n = 12.0;
+    cfg.control.zeta = 0.8;
+    cfg.sac.actor_hidden = vec![16, 16];
+    cfg.sac.activation = Activation::Tanh;
+    cfg.sac.actor_out_init_scale = 1.0;
+    cfg
+}
+
+fn starts(prm: &Params) -> Vec<EnvState> {
+    [([0.5, 0.0], [0.56, 0.04]), ([0.7, -0.1], [0.62, -0.05]), ([0.4, 0.1], [0.45, 0.02])]
+        .iter()
+        .map(|(p, t)| state(*p, [0.0, 0.0], *t, prm))
+        .collect()
+}
+
+fn with_params(actor: &Actor, params: Vec<Tensor>) -> Actor {
+    let mut mlp = actor.mlp().clone();
+    mlp.set_params(params).unwrap();
+    Actor::from_mlp(mlp, 2, -20.0, 2.0).unwrap()
+}
+
+/// The gradient's directional derivative along a random direction equals the central
+/// difference of the rollout's mean reward along it.
+#[test]
+fn rollout_gradient_matches_finite_differences_of_the_rollout() {
+    let cfg = smooth_task();
+    let prm = Params::from_config(&cfg);
+    let learner = ApgLearner::new(&cfg.sac, &ApgConfig::default(), &Device::Cpu, 7).unwrap();
+    let actor = learner.actor();
+    let s0 = starts(&prm);
+    // A terminal weight, so that its term is checked too.
+    let cfg_h = ApgConfig { horizon: 60, terminal_steps: 30, ..ApgConfig::default() };
+    let pool = pool();
+    let (stats, grads) = rollout_gradient(actor, &s0, &prm, &cfg_h, &pool).unwrap();
+    assert!(stats.grad_norm > 0.0 && stats.grad_norm.is_finite());
+    let params = actor.mlp().params();
+    // A fixed pseudo-random direction over every parameter (the log-std head included, whose
+    // gradient is zero: the rollout does not use it).
+    let mut seed = 12345u64;
+    let dirs: Vec<Tensor> = params
+        .iter()
+        .map(|p| {
+            let v: Vec<f32> = (0..p.elem_count())
+                .map(|_| {
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    ((seed >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
+                })
+                .collect();
+            Tensor::from_vec(v, p.dims(), &Device::Cpu).unwrap()
+        })
+        .collect();
+    let analytic: f64 = grads
+        .flat()
+        .iter()
+        .zip(&dirs)
+        .map(|(g, d)| f64::from((g * d).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()))
+        .sum();
+    let h = 1e-3;
+    let shifted = |sign: f64| {
+        let p: Vec<Tensor> = params.iter().zip(&dirs).map(|(p, d)| (p + d.affine(sign * h, 0.0).unwrap()).unwrap()).collect();
+        rollout_gradient(&with_params(actor, p), &s0, &prm, &cfg_h, &pool).unwrap().0.reward_mean
+    };
+    let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
+    assert!(analytic.abs() > 1e-6, "a degenerate direction: {analytic}");
+    let rel = (analytic - numeric).abs() / numeric.abs();
+    assert!(rel < 0.02, "directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+}
+
+/// A saved learner loads to the same parameters, optimizer state and counters, and both then
+/// take the same next step.
+#[test]
+fn learner_round_trips_bit_exactly() {
+    let cfg = smooth_task();
+    let prm = Params::from_config(&cfg);
+    let apg = ApgConfig { horizon: 20, ..ApgConfig::default() };
+    let pool = pool();
+    let mut a = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 3).unwrap();
+    a.update(&starts(&prm), &prm, &pool).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("apg.safetensors");
+    a.save(&path).unwrap();
+    let mut b = ApgLearner::load(&path, &cfg.sac, &apg, &Device::Cpu).unwrap();
+    assert_eq!(b.iterations(), 1);
+    let sa = a.update(&starts(&prm), &prm, &pool).unwrap();
+    let sb = b.update(&starts(&prm), &prm, &pool).unwrap();
+    assert_eq!(sa, sb);
+    for (x, y) in a.actor().mlp().params().iter().zip(b.actor().mlp().params()) {
+        let (x, y) = (x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), y.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert_eq!(x, y);
+    }
+}
+
+/// Learning: from the PD controller itself (a zero output layer), a few dozen steps raise the
+/// mean reward (lower the mean error) of the rollouts from fixed pairs.
+#[test]
+fn apg_improves_on_the_pd_controller() {
+    let mut cfg = smooth_task();
+    cfg.sac.actor_out_init_scale = 0.0;
+    cfg.sac.activation = Activation::Relu;
+    cfg.task.residual_scale = 0.6;
+    let prm = Params::from_config(&cfg);
+    let apg = ApgConfig { horizon: 120, lr: 1e-2, ..ApgConfig::default() };
+    let pool = pool();
+    let mut l = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 0).unwrap();
+    let s0: Vec<EnvState> = (0..16u32).map(|i| cspr::env::rng::reset_state(5, i, 0, &prm)).collect();
+    let first = l.update(&s0, &prm, &pool).unwrap();
+    let mut last = first;
+    for _ in 0..40 {
+        last = l.update(&s0, &prm, &pool).unwrap();
+    }
+    assert!(
+        last.error_mean < 0.95 * first.error_mean,
+        "mean error {:.3} mm after 40 steps, {:.3} mm for the PD alone",
+        last.error_mean * 1e3,
+        first.error_mean * 1e3
+    );
+}

@@ -77,19 +77,56 @@ fn train_cmd(out: &Path, sets: &[&str]) -> Command {
     c
 }
 
+/// The files of SAC's checkpoints, and the final one of `RESUME_SETS`.
+const SAC_CKPT: (&str, &[&str]) = ("ckpt-000000006000", &["learner.safetensors", "replay.safetensors", "env.safetensors"]);
+
 #[test]
 fn sigkill_then_resume_matches_an_uninterrupted_run() {
-    sigkill_then_resume(tmpdir("resume"), RESUME_SETS);
+    sigkill_then_resume(tmpdir("resume"), RESUME_SETS, SAC_CKPT);
+}
+
+/// The same for analytic policy gradients: 40 rollouts of 64 x 100 steps, a checkpoint every 5.
+#[test]
+fn apg_sigkill_then_resume_matches_an_uninterrupted_run() {
+    let sets = [
+        "train.algorithm=apg",
+        "train.num_envs=64",
+        "apg.horizon=100",
+        "apg.lr=3e-3",
+        "apg.grad_clip=0.01",
+        "apg.terminal_steps=100",
+        "train.total_env_steps=256000",
+        "train.log_interval=6400",
+        "train.eval_interval=64000",
+        "train.checkpoint_interval=32000",
+        "train.max_wall_s=0",
+        "train.select_best=true",
+        "eval.select_episodes=4",
+        "sac.actor_hidden=[32,32]",
+        "sac.actor_out_init_scale=0",
+        "task.action=pd_residual",
+        "task.observation=relative",
+        "task.obs_error_scale=30",
+        "task.reward=r1",
+        "task.episode_steps=200",
+        "eval.episodes=8",
+        "eval.backend=cpu",
+        "train.threads=2",
+    ];
+    sigkill_then_resume(tmpdir("resume-apg"), &sets, ("ckpt-000000256000", &["apg.safetensors"]));
 }
 
 /// With n-step returns the transitions held back at the kill are in the checkpoint.
 #[test]
 fn sigkill_then_resume_with_n_step_returns_matches_an_uninterrupted_run() {
     let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["sac.n_step=3"]).collect();
-    sigkill_then_resume(tmpdir("resume-nstep"), &sets);
+    sigkill_then_resume(tmpdir("resume-nstep"), &sets, SAC_CKPT);
 }
 
-fn sigkill_then_resume(root: PathBuf, sets: &[&str]) {
+/// Kill a run of `sets` after its second checkpoint, resume it, and compare everything with an
+/// uninterrupted run: the policy byte for byte, `files` of the final checkpoint `ckpt`, the
+/// metrics without timings, the evaluation.
+fn sigkill_then_resume(root: PathBuf, sets: &[&str], (ckpt, files): (&str, &[&str])) {
     let a = root.join("a");
     let b = root.join("b");
     let out = train_cmd(&a, sets).output().unwrap();
@@ -120,9 +157,9 @@ fn sigkill_then_resume(root: PathBuf, sets: &[&str]) {
     assert_eq!(ha, hb, "policy headers differ");
     // Byte for byte (metadata order included), so users can hash exported policies.
     assert!(std::fs::read(a.join("policy.safetensors")).unwrap() == std::fs::read(b.join("policy.safetensors")).unwrap());
-    for f in ["learner.safetensors", "replay.safetensors", "env.safetensors"] {
-        let (ha, da) = safetensors_parts(&a.join("ckpt-000000006000").join(f));
-        let (hb, db) = safetensors_parts(&b.join("ckpt-000000006000").join(f));
+    for f in files {
+        let (ha, da) = safetensors_parts(&a.join(ckpt).join(f));
+        let (hb, db) = safetensors_parts(&b.join(ckpt).join(f));
         assert!(da == db && ha == hb, "final checkpoint {f} differs");
     }
     let ma = metrics_without_timing(&a.join("metrics.csv"));

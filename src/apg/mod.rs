@@ -73,9 +73,8 @@ fn step_weight(t: usize, cfg: &ApgConfig) -> f64 {
 /// Forward: `u = tanh(mean(obs(x)))`, `x' = step(x, u)`. Backward, with `lambda = dJ/dx'`:
 /// `dJ/du = dr/du + lambda J_u`, `dJ/dx = dr/dx + lambda J_x + (dJ/dobs) dobs/dx`, where
 /// `dJ/dobs` and the parameter gradient come from the actor's backward pass at that step;
-/// `apg.grad_discount` multiplies `lambda` at every step back. An
-/// environment that terminates (the free workspace) contributes nothing after it. The
-/// per-environment physics runs on `pool`.
+/// `apg.grad_discount` multiplies `lambda` at every step back. An environment that terminates
+/// (the free workspace) contributes nothing after it. The per-environment physics runs on `pool`.
 pub fn rollout_gradient(
     actor: &Actor,
     starts: &[EnvState],

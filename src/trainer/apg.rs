@@ -7,7 +7,7 @@
 //! `train.seed`, environment i, episode k: a resumed run draws the same pairs without any
 //! generator state.
 use super::state::TrainerState;
-use super::run_loop::{interval_row, restore_best_policy, run_loop, Evaluation, LoopParts, TrainLoop};
+use super::run_loop::{interval_row, refuse_existing_run, resume_newest, run_loop, start_run_dir, Evaluation, LoopParts, TrainLoop};
 use super::{checkpoint, lr_scale, Progress, RunSummary};
 use super::{BEST_POLICY, KEEP_CHECKPOINTS};
 use crate::apg::ApgLearner;
@@ -50,17 +50,11 @@ fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
 impl ApgTrainer {
     /// A new run (see `Trainer::create`: `config.toml` and `run.json` once assembled).
     pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
-        if dir.join("config.toml").exists() {
-            anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
-        }
+        refuse_existing_run(dir)?;
         let device = crate::device::open(cfg.train.device)?;
         let learner = ApgLearner::new(&cfg.sac, &cfg.apg, &device, cfg.train.seed)?;
         let mut t = Self::assemble(cfg.clone(), dir, device, learner, TrainerState::fresh(cfg))?;
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
-        write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-        let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
-        write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
-        t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(0))?);
+        t.metrics = Some(start_run_dir(cfg, dir, group)?);
         Ok(t)
     }
 
@@ -68,28 +62,16 @@ impl ApgTrainer {
     pub fn resume(dir: &Path) -> Result<Self> {
         let cfg = Config::from_file(&dir.join("config.toml"))?;
         let device = crate::device::open(cfg.train.device)?;
-        let mut last_err = None;
-        for ckpt in checkpoint::checkpoints_newest_first(dir)? {
-            let load = || -> Result<Self> {
-                let path = ckpt.join("trainer.json");
-                let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-                let st: TrainerState = serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
-                let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.sac, &cfg.apg, &device)?;
-                Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
-            };
-            match load() {
-                Ok(mut t) => {
-                    if let Some(e) = &last_err {
-                        eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
-                    }
-                    restore_best_policy(dir, &ckpt)?;
-                    t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(t.st.env_steps))?);
-                    return Ok(t);
-                }
-                Err(e) => last_err = Some(e.context(format!("checkpoint {}", ckpt.display()))),
-            }
-        }
-        Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
+        let load = |ckpt: &Path| -> Result<Self> {
+            let path = ckpt.join("trainer.json");
+            let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            let st: TrainerState = serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+            let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.sac, &cfg.apg, &device)?;
+            Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
+        };
+        let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;
+        t.metrics = Some(log);
+        Ok(t)
     }
 
     fn assemble(cfg: Config, dir: &Path, device: Device, learner: ApgLearner, st: TrainerState) -> Result<Self> {
@@ -118,6 +100,16 @@ impl ApgTrainer {
         Ok(())
     }
 
+    /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
+    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
+        run_loop(self, progress)
+    }
+}
+
+impl TrainLoop for ApgTrainer {
+    fn parts(&mut self) -> LoopParts<'_> {
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+    }
     /// One iteration: fresh pairs, one rollout, one Adam step.
     fn iterate(&mut self) -> Result<()> {
         let t0 = Instant::now();
@@ -140,7 +132,15 @@ impl ApgTrainer {
         self.st.times.update += t0.elapsed().as_secs_f64();
         Ok(())
     }
-
+    fn actor(&self) -> Actor {
+        self.learner.actor().clone()
+    }
+    fn updates(&self) -> u64 {
+        self.learner.iterations()
+    }
+    fn export_policy(&self, path: &Path) -> Result<()> {
+        self.learner.actor().export(path, crate::policy::metadata(&self.cfg))
+    }
     fn log_row(&mut self) -> Result<MetricsRow> {
         let mut row = interval_row(&mut self.st, self.learner.iterations());
         // The actor's loss is the negated objective; SAC's other columns have no meaning here.
@@ -149,12 +149,7 @@ impl ApgTrainer {
         self.metrics.as_mut().context("metrics log not open")?.write(&row)?;
         Ok(row)
     }
-
-    pub fn export_policy(&self, path: &Path) -> Result<()> {
-        self.learner.actor().export(path, crate::policy::metadata(&self.cfg))
-    }
-
-    pub fn checkpoint(&mut self) -> Result<PathBuf> {
+    fn checkpoint(&mut self) -> Result<PathBuf> {
         let t = Instant::now();
         let state_json = serde_json::to_vec_pretty(&self.st)?;
         let learner = &self.learner;
@@ -169,34 +164,5 @@ impl ApgTrainer {
         })?;
         self.st.times.checkpoint += t.elapsed().as_secs_f64();
         Ok(dir)
-    }
-
-    /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
-    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
-        run_loop(self, progress)
-    }
-}
-
-impl TrainLoop for ApgTrainer {
-    fn parts(&mut self) -> LoopParts<'_> {
-        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
-    }
-    fn iterate(&mut self) -> Result<()> {
-        ApgTrainer::iterate(self)
-    }
-    fn actor(&self) -> Actor {
-        self.learner.actor().clone()
-    }
-    fn updates(&self) -> u64 {
-        self.learner.iterations()
-    }
-    fn export_policy(&self, path: &Path) -> Result<()> {
-        ApgTrainer::export_policy(self, path)
-    }
-    fn log_row(&mut self) -> Result<MetricsRow> {
-        ApgTrainer::log_row(self)
-    }
-    fn checkpoint(&mut self) -> Result<PathBuf> {
-        ApgTrainer::checkpoint(self)
     }
 }

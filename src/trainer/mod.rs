@@ -11,7 +11,7 @@ pub mod checkpoint;
 mod run_loop;
 mod state;
 
-use run_loop::{interval_row, restore_best_policy, run_loop, Evaluation, LoopParts, TrainLoop};
+use run_loop::{interval_row, refuse_existing_run, resume_newest, run_loop, start_run_dir, Evaluation, LoopParts, TrainLoop};
 
 pub use state::StageTimes;
 
@@ -115,15 +115,9 @@ impl Trainer {
     /// config's name, for plots and reports). `config.toml` and `run.json` are written once the
     /// run is assembled.
     pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
-        if dir.join("config.toml").exists() {
-            anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
-        }
+        refuse_existing_run(dir)?;
         let mut t = Self::assemble(cfg.clone(), dir, RunState::Fresh)?;
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
-        write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-        let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
-        write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
-        t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(0))?);
+        t.metrics = Some(start_run_dir(cfg, dir, group)?);
         Ok(t)
     }
 
@@ -131,21 +125,10 @@ impl Trainer {
     /// is reported on stderr and skipped (and left in place).
     pub fn resume(dir: &Path) -> Result<Self> {
         let cfg = Config::from_file(&dir.join("config.toml"))?;
-        let mut last_err = None;
-        for ckpt in checkpoint::checkpoints_newest_first(dir)? {
-            match Self::assemble(cfg.clone(), dir, RunState::Checkpoint(ckpt.clone())) {
-                Ok(mut t) => {
-                    if let Some(e) = &last_err {
-                        eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
-                    }
-                    restore_best_policy(dir, &ckpt)?;
-                    t.metrics = Some(MetricsLog::open(&dir.join("metrics.csv"), Some(t.st.env_steps))?);
-                    return Ok(t);
-                }
-                Err(e) => last_err = Some(e.context(format!("checkpoint {}", ckpt.display()))),
-            }
-        }
-        Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
+        let load = |ckpt: &Path| Self::assemble(cfg.clone(), dir, RunState::Checkpoint(ckpt.to_path_buf()));
+        let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;
+        t.metrics = Some(log);
+        Ok(t)
     }
 
     /// Build every part of a run of `cfg` in `dir` from `state`; writes nothing.
@@ -216,6 +199,22 @@ impl Trainer {
         self.learner.set_threads(learner_threads(threads))
     }
 
+    /// Evaluate the current deterministic policy on the fixed evaluation set.
+    pub fn evaluate(&mut self) -> Result<EvalReport> {
+        let actor = self.learner.actor().clone();
+        self.evals.evaluate(&self.cfg, &actor, &self.device, false, &mut self.st)
+    }
+
+    /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
+    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
+        run_loop(self, progress)
+    }
+}
+
+impl TrainLoop for Trainer {
+    fn parts(&mut self) -> LoopParts<'_> {
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+    }
     /// One iteration: N actions, one batched step, N transitions, G updates.
     fn iterate(&mut self) -> Result<()> {
         let n = self.cfg.train.num_envs;
@@ -276,21 +275,23 @@ impl Trainer {
         times.update += (t4 - t3).as_secs_f64();
         Ok(())
     }
-
-    /// Evaluate the current deterministic policy on the fixed evaluation set.
-    pub fn evaluate(&mut self) -> Result<EvalReport> {
-        let actor = self.learner.actor().clone();
-        self.evals.evaluate(&self.cfg, &actor, &self.device, false, &mut self.st)
+    fn actor(&self) -> Actor {
+        self.learner.actor().clone()
     }
-
+    fn updates(&self) -> u64 {
+        self.learner.updates()
+    }
+    /// Export the actor with the metadata a user needs to run it elsewhere.
+    fn export_policy(&self, path: &Path) -> Result<()> {
+        self.learner.export_actor(path, crate::policy::metadata(&self.cfg))
+    }
     fn log_row(&mut self) -> Result<MetricsRow> {
         let row = interval_row(&mut self.st, self.learner.updates());
         self.metrics.as_mut().context("metrics log not open")?.write(&row)?;
         Ok(row)
     }
-
     /// Write a checkpoint of the whole run (learner, replay, envs, RNGs, counters).
-    pub fn checkpoint(&mut self) -> Result<PathBuf> {
+    fn checkpoint(&mut self) -> Result<PathBuf> {
         let t = Instant::now();
         self.st.keep_rng(&self.rng);
         let env_file = EnvFile { snapshot: self.env.snapshot()?, obs: self.obs.clone(), episode_returns: self.ep_returns.clone() };
@@ -314,40 +315,6 @@ impl Trainer {
         })?;
         self.st.times.checkpoint += t.elapsed().as_secs_f64();
         Ok(dir)
-    }
-
-    /// Export the actor with the metadata a user needs to run it elsewhere.
-    pub fn export_policy(&self, path: &Path) -> Result<()> {
-        self.learner.export_actor(path, crate::policy::metadata(&self.cfg))
-    }
-
-    /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
-    pub fn run(&mut self, progress: &mut dyn Progress) -> Result<RunSummary> {
-        run_loop(self, progress)
-    }
-}
-
-impl TrainLoop for Trainer {
-    fn parts(&mut self) -> LoopParts<'_> {
-        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
-    }
-    fn iterate(&mut self) -> Result<()> {
-        Trainer::iterate(self)
-    }
-    fn actor(&self) -> Actor {
-        self.learner.actor().clone()
-    }
-    fn updates(&self) -> u64 {
-        self.learner.updates()
-    }
-    fn export_policy(&self, path: &Path) -> Result<()> {
-        Trainer::export_policy(self, path)
-    }
-    fn log_row(&mut self) -> Result<MetricsRow> {
-        Trainer::log_row(self)
-    }
-    fn checkpoint(&mut self) -> Result<PathBuf> {
-        Trainer::checkpoint(self)
     }
 }
 

@@ -3,12 +3,12 @@
 //! evaluation. SAC's `Trainer` and APG's `ApgTrainer` supply only what one iteration does and what
 //! their checkpoints hold.
 use super::state::{StageTimes, TrainerState};
-use super::{Progress, RunSummary, BEST_POLICY};
+use super::{checkpoint, Progress, RunSummary, BEST_POLICY};
 use crate::config::Config;
 use crate::env::{self, BatchedEnv};
 use crate::eval::{self, Driver, EvalReport, EvalSet};
 use crate::io::write_atomic;
-use crate::metrics::MetricsRow;
+use crate::metrics::{MetricsLog, MetricsRow};
 use crate::sac::Actor;
 use anyhow::{Context, Result};
 use candle_core::Device;
@@ -205,9 +205,52 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
     Ok(RunSummary { dir, env_steps: st.env_steps, updates, wall_s: st.wall_s, eval: report, times: st.times.clone() })
 }
 
+/// Refuse a directory that already holds a run.
+pub(crate) fn refuse_existing_run(dir: &Path) -> Result<()> {
+    if dir.join("config.toml").exists() {
+        anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
+    }
+    Ok(())
+}
+
+/// Write `config.toml` and `run.json` of a new (assembled) run in group `group`, and open its
+/// metrics log.
+pub(crate) fn start_run_dir(cfg: &Config, dir: &Path, group: &str) -> Result<MetricsLog> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
+    write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+    let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
+    write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
+    MetricsLog::open(&dir.join("metrics.csv"), Some(0))
+}
+
+/// The run in `dir` from its newest checkpoint that `load` assembles (a newer one that does not
+/// load is reported on stderr, skipped and left in place), its best policy restored from that
+/// checkpoint and its metrics log reopened at the checkpoint's `env_steps`.
+pub(crate) fn resume_newest<T>(
+    dir: &Path,
+    mut load: impl FnMut(&Path) -> Result<T>,
+    env_steps: impl Fn(&T) -> u64,
+) -> Result<(T, MetricsLog)> {
+    let mut last_err = None;
+    for ckpt in checkpoint::checkpoints_newest_first(dir)? {
+        match load(&ckpt) {
+            Ok(t) => {
+                if let Some(e) = &last_err {
+                    eprintln!("warning: the newer checkpoint could not be loaded ({e:#}); resuming from {}", ckpt.display());
+                }
+                restore_best_policy(dir, &ckpt)?;
+                let log = MetricsLog::open(&dir.join("metrics.csv"), Some(env_steps(&t)))?;
+                return Ok((t, log));
+            }
+            Err(e) => last_err = Some(e.context(format!("checkpoint {}", ckpt.display()))),
+        }
+    }
+    Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
+}
+
 /// The best policy of a resumed run is the one its checkpoint holds (a newer file was written
 /// after the checkpoint by the run that crashed).
-pub(crate) fn restore_best_policy(dir: &Path, ckpt: &Path) -> Result<()> {
+fn restore_best_policy(dir: &Path, ckpt: &Path) -> Result<()> {
     let in_ckpt = ckpt.join(BEST_POLICY);
     let here = dir.join(BEST_POLICY);
     if in_ckpt.exists() {

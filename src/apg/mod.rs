@@ -48,8 +48,8 @@ pub struct RolloutStats {
 
 /// What the backward pass keeps of one step of every environment.
 struct StepRecord {
-    derivs: Vec<Option<StepDerivatives>>,
-    obs_jac: Vec<[[f64; STATE_DIM]; OBS_DIM]>,
+    /// Per environment, while it is live: the step's derivatives and `d obs / d x` before it.
+    live: Vec<Option<(StepDerivatives, [[f64; STATE_DIM]; OBS_DIM])>>,
     actions: Vec<[f64; ACT_DIM]>,
     tape: crate::sac::MlpTape,
     /// The step's weight in the objective.
@@ -103,16 +103,16 @@ pub fn rollout_gradient(
         let (head, tape) = mlp.forward_taped(&Tensor::from_vec(obs, (n, OBS_DIM), &device)?)?;
         let mean = head.squeeze(0)?.narrow(1, 0, ACT_DIM)?.to_vec2::<f32>()?;
         let actions: Vec<[f64; ACT_DIM]> = mean.iter().map(|m| [f64::from(m[0]).tanh(), f64::from(m[1]).tanh()]).collect();
-        let (derivs, obs_jac): (Vec<_>, Vec<_>) = pool.install(|| {
+        let live: Vec<_> = pool.install(|| {
             states
                 .par_iter()
                 .zip(&actions)
                 .zip(&alive)
-                .map(|((s, u), &live)| (live.then(|| step_derivatives(s, *u, prm)), observation_jacobian(s, prm)))
-                .unzip()
+                .map(|((s, u), &a)| a.then(|| (step_derivatives(s, *u, prm), observation_jacobian(s, prm))))
+                .collect()
         });
-        for (i, d) in derivs.iter().enumerate() {
-            if let Some(d) = d {
+        for (i, l) in live.iter().enumerate() {
+            if let Some((d, _)) = l {
                 states[i] = d.next;
                 reward_sum += weight * d.result.reward;
                 error_sum += weight * d.result.error;
@@ -124,7 +124,7 @@ pub fn rollout_gradient(
                 }
             }
         }
-        records.push(StepRecord { derivs, obs_jac, actions, tape, weight });
+        records.push(StepRecord { live, actions, tape, weight });
     }
     ensure!(live_steps > 0, "no environment took a step");
     // J = sum weight_t r_t / sum weight_t: the reward derivatives of step t carry w weight_t.
@@ -136,23 +136,15 @@ pub fn rollout_gradient(
         let mut d_head = vec![0.0f32; n * out_dim];
         let mut carried = vec![[0.0f64; STATE_DIM]; n];
         for i in 0..n {
-            let Some(d) = &rec.derivs[i] else { continue };
+            let Some((d, _)) = &rec.live[i] else { continue };
             let l = lambda[i].map(|x| x * grad_discount);
-            for j in 0..ACT_DIM {
-                let mut g = w * rec.weight * d.dreward_daction[j];
-                for (k, lk) in l.iter().enumerate() {
-                    g += lk * d.dnext_daction[k][j];
-                }
+            let rw = w * rec.weight;
+            let du = add_vjp(d.dreward_daction.map(|r| rw * r), &l, &d.dnext_daction);
+            for (j, g) in du.iter().enumerate() {
                 let u = rec.actions[i][j];
                 d_head[i * out_dim + j] = (g * (1.0 - u * u)) as f32;
             }
-            for j in 0..STATE_DIM {
-                let mut g = w * rec.weight * d.dreward_dstate[j];
-                for (k, lk) in l.iter().enumerate() {
-                    g += lk * d.dnext_dstate[k][j];
-                }
-                carried[i][j] = g;
-            }
+            carried[i] = add_vjp(d.dreward_dstate.map(|r| rw * r), &l, &d.dnext_dstate);
         }
         let d_out = Tensor::from_vec(d_head, (1, n, out_dim), &device)?;
         let (g, d_obs) = mlp.backward(&rec.tape, &d_out, true, Some(0..OBS_DIM))?;
@@ -162,16 +154,10 @@ pub fn rollout_gradient(
             Some(acc) => acc.add(&g, mlp.kernels)?,
         });
         let d_obs = d_obs.context("the actor's backward pass gave no input gradient")?.squeeze(0)?.to_vec2::<f32>()?;
-        for i in 0..n {
-            if rec.derivs[i].is_none() {
-                continue;
-            }
-            for j in 0..STATE_DIM {
-                let mut g = carried[i][j];
-                for (k, dk) in d_obs[i].iter().enumerate() {
-                    g += f64::from(*dk) * rec.obs_jac[i][k][j];
-                }
-                carried[i][j] = g;
+        for (i, l) in rec.live.iter().enumerate() {
+            if let Some((_, obs_jac)) = l {
+                let d_obs: [f64; OBS_DIM] = std::array::from_fn(|k| f64::from(d_obs[i][k]));
+                carried[i] = add_vjp(carried[i], &d_obs, obs_jac);
             }
         }
         lambda = carried;
@@ -185,6 +171,17 @@ pub fn rollout_gradient(
         invalid_actions: invalid,
     };
     Ok((stats, grads))
+}
+
+/// `base + v J` for a Jacobian `J` with rows `[M][N]`: the gradient carried back through `J`.
+fn add_vjp<const M: usize, const N: usize>(base: [f64; N], v: &[f64; M], jac: &[[f64; N]; M]) -> [f64; N] {
+    let mut g = base;
+    for (j, gj) in g.iter_mut().enumerate() {
+        for (k, vk) in v.iter().enumerate() {
+            *gj += vk * jac[k][j];
+        }
+    }
+    g
 }
 
 /// `sqrt(sum of squares)` over every tensor.

@@ -6,7 +6,7 @@
 //! threshold (or none), final error, updates, env steps; JSON lines, a table, a plot.
 use crate::config::{Config, ConfigError};
 use crate::metrics::read_metrics;
-use crate::trainer::{NoProgress, Trainer};
+use crate::trainer::{AnyTrainer, NoProgress};
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::io::Write;
@@ -132,7 +132,7 @@ pub fn run_study(base: &Config, group: &str, spec: &StudySpec, out: &mut dyn Wri
 }
 
 fn run_cell(cfg: &Config, group: &str, dir: &Path, cell: &[(String, String)], seed: u64, (thr, ok): (f64, f64)) -> Result<StudyRow> {
-    let mut t = Trainer::create(cfg, dir, group)?;
+    let mut t = AnyTrainer::create(cfg, dir, group)?;
     let s = t.run(&mut NoProgress)?;
     // The first logged evaluation that met the threshold (the trainer logs a row after each).
     let rows = read_metrics(&dir.join("metrics.csv"))?;

@@ -47,66 +47,56 @@ pub struct StepDerivatives {
     pub dreward_daction: [f64; ACT_DIM],
 }
 
+/// Central differences of `f` at `x0`: column j of the result is
+/// `(f(x0 + h e_j) - f(x0 - h e_j)) / 2h`, `h = FD_STEP`; row i is output i.
+fn central_differences<const N: usize, const M: usize>(x0: [f64; N], f: impl Fn([f64; N]) -> [f64; M]) -> [[f64; N]; M] {
+    let inv = 0.5 / FD_STEP;
+    let mut jac = [[0.0; N]; M];
+    for j in 0..N {
+        let (mut lo, mut hi) = (x0, x0);
+        lo[j] -= FD_STEP;
+        hi[j] += FD_STEP;
+        let (fl, fh) = (f(lo), f(hi));
+        for i in 0..M {
+            jac[i][j] = (fh[i] - fl[i]) * inv;
+        }
+    }
+    jac
+}
+
+/// The next state `[p, v, a]` and the reward, as one vector (the step's differentiated outputs).
+const STEP_OUT: usize = STATE_DIM + 1;
+
 /// [`action::step`] from `s` under `u`, with its derivatives by central differences.
 pub fn step_derivatives(s: &EnvState, u: [f64; ACT_DIM], prm: &Params) -> StepDerivatives {
-    let run = |x: &[f64; STATE_DIM], u: [f64; ACT_DIM]| {
+    let run = |x: &[f64; STATE_DIM], u: [f64; ACT_DIM]| -> [f64; STEP_OUT] {
         let mut st = with_state(s, x);
         let r = action::step(&mut st, u, prm);
-        (state_vector(&st), r.reward)
+        let mut out = [0.0; STEP_OUT];
+        out[..STATE_DIM].copy_from_slice(&state_vector(&st));
+        out[STATE_DIM] = r.reward;
+        out
     };
     let x0 = state_vector(s);
     let mut next = *s;
     let result = action::step(&mut next, u, prm);
-    let mut d = StepDerivatives {
+    let jx = central_differences(x0, |x| run(&x, u));
+    let ju = central_differences(u, |u| run(&x0, u));
+    StepDerivatives {
         next,
         result,
-        dnext_dstate: [[0.0; STATE_DIM]; STATE_DIM],
-        dnext_daction: [[0.0; ACT_DIM]; STATE_DIM],
-        dreward_dstate: [0.0; STATE_DIM],
-        dreward_daction: [0.0; ACT_DIM],
-    };
-    let inv = 0.5 / FD_STEP;
-    for j in 0..STATE_DIM {
-        let (mut lo, mut hi) = (x0, x0);
-        lo[j] -= FD_STEP;
-        hi[j] += FD_STEP;
-        let ((xl, rl), (xh, rh)) = (run(&lo, u), run(&hi, u));
-        for i in 0..STATE_DIM {
-            d.dnext_dstate[i][j] = (xh[i] - xl[i]) * inv;
-        }
-        d.dreward_dstate[j] = (rh - rl) * inv;
+        dnext_dstate: std::array::from_fn(|i| jx[i]),
+        dnext_daction: std::array::from_fn(|i| ju[i]),
+        dreward_dstate: jx[STATE_DIM],
+        dreward_daction: ju[STATE_DIM],
     }
-    for j in 0..ACT_DIM {
-        let (mut lo, mut hi) = (u, u);
-        lo[j] -= FD_STEP;
-        hi[j] += FD_STEP;
-        let ((xl, rl), (xh, rh)) = (run(&x0, lo), run(&x0, hi));
-        for i in 0..STATE_DIM {
-            d.dnext_daction[i][j] = (xh[i] - xl[i]) * inv;
-        }
-        d.dreward_daction[j] = (rh - rl) * inv;
-    }
-    d
 }
 
 /// `d obs / d x` at `s` (`[OBS_DIM][STATE_DIM]`), by the same central differences of
 /// [`observation`] (exact for today's observations, which are affine in the state).
 pub fn observation_jacobian(s: &EnvState, prm: &Params) -> [[f64; STATE_DIM]; OBS_DIM] {
-    let x0 = state_vector(s);
-    let obs = |x: &[f64; STATE_DIM]| {
-        let t = with_state(s, x);
+    central_differences(state_vector(s), |x| {
+        let t = with_state(s, &x);
         observation(t.p, t.v, t.a, t.target, prm)
-    };
-    let mut j_obs = [[0.0; STATE_DIM]; OBS_DIM];
-    let inv = 0.5 / FD_STEP;
-    for j in 0..STATE_DIM {
-        let (mut lo, mut hi) = (x0, x0);
-        lo[j] -= FD_STEP;
-        hi[j] += FD_STEP;
-        let (ol, oh) = (obs(&lo), obs(&hi));
-        for i in 0..OBS_DIM {
-            j_obs[i][j] = (oh[i] - ol[i]) * inv;
-        }
-    }
-    j_obs
+    })
 }

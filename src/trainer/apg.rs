@@ -7,14 +7,13 @@
 //! `train.seed`, environment i, episode k: a resumed run draws the same pairs without any
 //! generator state.
 use super::state::TrainerState;
-use super::run_loop::{interval_row, refuse_existing_run, resume_newest, run_loop, start_run_dir, Evaluation, LoopParts, TrainLoop};
-use super::{checkpoint, lr_scale, Progress, RunSummary};
-use super::{BEST_POLICY, KEEP_CHECKPOINTS};
+use super::run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, run_loop, save_run_checkpoint, start_run_dir};
+use super::run_loop::{Evaluation, LoopParts, TrainLoop};
+use super::{lr_scale, Progress, RunSummary};
 use crate::apg::ApgLearner;
 use crate::config::Config;
 use crate::env::dynamics::Params;
 use crate::env::rng;
-use crate::io::write_atomic;
 use crate::metrics::{MetricsLog, MetricsRow};
 use crate::sac::Actor;
 use anyhow::{Context, Result};
@@ -58,14 +57,12 @@ impl ApgTrainer {
         Ok(t)
     }
 
-    /// Continue the run in `dir` from its newest checkpoint that loads.
-    pub fn resume(dir: &Path) -> Result<Self> {
-        let cfg = Config::from_file(&dir.join("config.toml"))?;
+    /// Continue the run of `cfg` (its `config.toml`) in `dir` from its newest checkpoint that
+    /// loads.
+    pub fn resume(cfg: Config, dir: &Path) -> Result<Self> {
         let device = crate::device::open(cfg.train.device)?;
         let load = |ckpt: &Path| -> Result<Self> {
-            let path = ckpt.join("trainer.json");
-            let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-            let st: TrainerState = serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+            let st = load_trainer_state(ckpt)?;
             let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.sac, &cfg.apg, &device)?;
             Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
         };
@@ -150,19 +147,7 @@ impl TrainLoop for ApgTrainer {
         Ok(row)
     }
     fn checkpoint(&mut self) -> Result<PathBuf> {
-        let t = Instant::now();
-        let state_json = serde_json::to_vec_pretty(&self.st)?;
         let learner = &self.learner;
-        let best = self.dir.join(BEST_POLICY);
-        let dir = checkpoint::save_checkpoint(&self.dir, self.st.env_steps, KEEP_CHECKPOINTS, |tmp| {
-            learner.save(&tmp.join(LEARNER_FILE))?;
-            write_atomic(&tmp.join("trainer.json"), &state_json)?;
-            if best.exists() {
-                std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
-            }
-            Ok(())
-        })?;
-        self.st.times.checkpoint += t.elapsed().as_secs_f64();
-        Ok(dir)
+        save_run_checkpoint(&self.dir, &mut self.st, |tmp| learner.save(&tmp.join(LEARNER_FILE)))
     }
 }

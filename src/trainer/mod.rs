@@ -11,7 +11,8 @@ pub mod checkpoint;
 mod run_loop;
 mod state;
 
-use run_loop::{interval_row, refuse_existing_run, resume_newest, run_loop, start_run_dir, Evaluation, LoopParts, TrainLoop};
+use run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, run_loop, save_run_checkpoint, start_run_dir};
+use run_loop::{Evaluation, LoopParts, TrainLoop};
 
 pub use state::StageTimes;
 
@@ -121,10 +122,9 @@ impl Trainer {
         Ok(t)
     }
 
-    /// Continue the run in `dir` from its newest checkpoint that loads; an unreadable newer one
-    /// is reported on stderr and skipped (and left in place).
-    pub fn resume(dir: &Path) -> Result<Self> {
-        let cfg = Config::from_file(&dir.join("config.toml"))?;
+    /// Continue the run of `cfg` (its `config.toml`) in `dir` from its newest checkpoint that
+    /// loads; an unreadable newer one is reported on stderr and skipped (and left in place).
+    pub fn resume(cfg: Config, dir: &Path) -> Result<Self> {
         let load = |ckpt: &Path| Self::assemble(cfg.clone(), dir, RunState::Checkpoint(ckpt.to_path_buf()));
         let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;
         t.metrics = Some(log);
@@ -147,10 +147,7 @@ impl Trainer {
                 (TrainerState::fresh(&cfg), learner, replay, obs, vec![0.0; n], NStepWindow::new(n_step, gamma, n)?)
             }
             RunState::Checkpoint(ckpt) => {
-                let path = ckpt.join("trainer.json");
-                let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-                let st: TrainerState =
-                    serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))?;
+                let st = load_trainer_state(ckpt)?;
                 let learner = Learner::load(&ckpt.join("learner.safetensors"), &cfg.sac, &device)?;
                 let replay_path = ckpt.join("replay.safetensors");
                 let replay = if replay_path.exists() {
@@ -197,12 +194,6 @@ impl Trainer {
     pub fn set_threads(&mut self, threads: usize) -> Result<()> {
         self.cfg.train.threads = threads;
         self.learner.set_threads(learner_threads(threads))
-    }
-
-    /// Evaluate the current deterministic policy on the fixed evaluation set.
-    pub fn evaluate(&mut self) -> Result<EvalReport> {
-        let actor = self.learner.actor().clone();
-        self.evals.evaluate(&self.cfg, &actor, &self.device, false, &mut self.st)
     }
 
     /// Train until `train.total_env_steps` (or `train.max_wall_s`), then evaluate and export.
@@ -292,29 +283,19 @@ impl TrainLoop for Trainer {
     }
     /// Write a checkpoint of the whole run (learner, replay, envs, RNGs, counters).
     fn checkpoint(&mut self) -> Result<PathBuf> {
-        let t = Instant::now();
         self.st.keep_rng(&self.rng);
         let env_file = EnvFile { snapshot: self.env.snapshot()?, obs: self.obs.clone(), episode_returns: self.ep_returns.clone() };
-        let state_json = serde_json::to_vec_pretty(&self.st)?;
         let nstep_json = serde_json::to_vec(&self.nstep)?;
         let keep_replay = self.cfg.train.checkpoint_replay;
         let (learner, replay) = (&self.learner, &self.replay);
-        let best = self.dir.join(BEST_POLICY);
-        let dir = checkpoint::save_checkpoint(&self.dir, self.st.env_steps, KEEP_CHECKPOINTS, |tmp| {
+        save_run_checkpoint(&self.dir, &mut self.st, |tmp| {
             learner.save(&tmp.join("learner.safetensors"))?;
             if keep_replay {
                 replay.save(&tmp.join("replay.safetensors"))?;
             }
             env_file.save(&tmp.join("env.safetensors"))?;
-            write_atomic(&tmp.join("trainer.json"), &state_json)?;
-            write_atomic(&tmp.join(checkpoint::NSTEP_FILE), &nstep_json)?;
-            if best.exists() {
-                std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
-            }
-            Ok(())
-        })?;
-        self.st.times.checkpoint += t.elapsed().as_secs_f64();
-        Ok(dir)
+            write_atomic(&tmp.join(checkpoint::NSTEP_FILE), &nstep_json)
+        })
     }
 }
 
@@ -337,8 +318,8 @@ impl AnyTrainer {
     pub fn resume(dir: &Path) -> Result<Self> {
         let cfg = Config::from_file(&dir.join("config.toml"))?;
         Ok(match cfg.train.algorithm {
-            Algorithm::Sac => Self::Sac(Box::new(Trainer::resume(dir)?)),
-            Algorithm::Apg => Self::Apg(Box::new(apg::ApgTrainer::resume(dir)?)),
+            Algorithm::Sac => Self::Sac(Box::new(Trainer::resume(cfg, dir)?)),
+            Algorithm::Apg => Self::Apg(Box::new(apg::ApgTrainer::resume(cfg, dir)?)),
         })
     }
 

@@ -3,7 +3,7 @@
 //! evaluation. SAC's `Trainer` and APG's `ApgTrainer` supply only what one iteration does and what
 //! their checkpoints hold.
 use super::state::{StageTimes, TrainerState};
-use super::{checkpoint, Progress, RunSummary, BEST_POLICY};
+use super::{checkpoint, Progress, RunSummary, BEST_POLICY, KEEP_CHECKPOINTS};
 use crate::config::Config;
 use crate::env::{self, BatchedEnv};
 use crate::eval::{self, Driver, EvalReport, EvalSet};
@@ -58,7 +58,7 @@ impl Evaluation {
 
     /// Score `actor` on the selection set; true if it is the best so far (recorded in `st`),
     /// which the caller then exports as the best policy.
-    pub(crate) fn select(&mut self, cfg: &Config, actor: &Actor, device: &Device, st: &mut TrainerState) -> Result<bool> {
+    fn select(&mut self, cfg: &Config, actor: &Actor, device: &Device, st: &mut TrainerState) -> Result<bool> {
         let r = self.evaluate(cfg, actor, device, true, st)?;
         let score = r.holdable.final_error + r.all.mean_error;
         st.last_select = Some(score);
@@ -97,7 +97,7 @@ pub(crate) trait TrainLoop {
 }
 
 /// Evaluate `actor` on the evaluation set (`selection = false`) or the selection set.
-pub(crate) fn evaluate_actor(t: &mut dyn TrainLoop, actor: &Actor, selection: bool) -> Result<EvalReport> {
+fn evaluate_actor(t: &mut dyn TrainLoop, actor: &Actor, selection: bool) -> Result<EvalReport> {
     let p = t.parts();
     p.evals.evaluate(p.cfg, actor, p.device, selection, p.st)
 }
@@ -135,10 +135,7 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
         let st = t.parts().st;
         st.wall_s = wall0 + start.elapsed().as_secs_f64();
         let env_steps = st.env_steps;
-        if env_steps >= st.next_eval {
-            while st.next_eval <= env_steps {
-                st.next_eval += tc.eval_interval;
-            }
+        if due(&mut st.next_eval, tc.eval_interval, env_steps) {
             let actor = t.actor();
             let r = evaluate_actor(t, &actor, false)?;
             if tc.select_best {
@@ -151,19 +148,11 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
                 progress.update(env_steps, &progress_message(&row));
             }
         }
-        let st = t.parts().st;
-        if env_steps >= st.next_log {
-            while st.next_log <= env_steps {
-                st.next_log += tc.log_interval;
-            }
+        if due(&mut t.parts().st.next_log, tc.log_interval, env_steps) {
             let row = t.log_row()?;
             progress.update(env_steps, &progress_message(&row));
         }
-        let st = t.parts().st;
-        if env_steps >= st.next_checkpoint {
-            while st.next_checkpoint <= env_steps {
-                st.next_checkpoint += tc.checkpoint_interval;
-            }
+        if due(&mut t.parts().st.next_checkpoint, tc.checkpoint_interval, env_steps) {
             t.checkpoint()?;
         }
         let st = t.parts().st;
@@ -203,6 +192,18 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
     ));
     let st = t.parts().st;
     Ok(RunSummary { dir, env_steps: st.env_steps, updates, wall_s: st.wall_s, eval: report, times: st.times.clone() })
+}
+
+/// Whether a scheduled event at `next` is due at `env_steps`; if so `next` moves past it by
+/// whole `interval`s (an event that is off waits at `u64::MAX`, never due).
+fn due(next: &mut u64, interval: u64, env_steps: u64) -> bool {
+    if env_steps < *next {
+        return false;
+    }
+    while *next <= env_steps {
+        *next += interval;
+    }
+    true
 }
 
 /// Refuse a directory that already holds a run.
@@ -248,6 +249,34 @@ pub(crate) fn resume_newest<T>(
     Err(last_err.unwrap_or_else(|| anyhow::anyhow!("{} has no checkpoint", dir.display())))
 }
 
+/// Name of the trainer's state in a checkpoint.
+const TRAINER_STATE: &str = "trainer.json";
+
+/// Write checkpoint `ckpt-<env_steps>` of the run in `dir`: the learner's own files by `fill`,
+/// then the trainer state and the best policy so far, which every trainer's checkpoint holds.
+pub(crate) fn save_run_checkpoint(dir: &Path, st: &mut TrainerState, fill: impl FnOnce(&Path) -> Result<()>) -> Result<PathBuf> {
+    let t = Instant::now();
+    let state_json = serde_json::to_vec_pretty(&*st)?;
+    let best = dir.join(BEST_POLICY);
+    let ckpt = checkpoint::save_checkpoint(dir, st.env_steps, KEEP_CHECKPOINTS, |tmp| {
+        fill(tmp)?;
+        write_atomic(&tmp.join(TRAINER_STATE), &state_json)?;
+        if best.exists() {
+            std::fs::copy(&best, tmp.join(BEST_POLICY)).with_context(|| format!("cannot copy {}", best.display()))?;
+        }
+        Ok(())
+    })?;
+    st.times.checkpoint += t.elapsed().as_secs_f64();
+    Ok(ckpt)
+}
+
+/// The trainer state a checkpoint holds.
+pub(crate) fn load_trainer_state(ckpt: &Path) -> Result<TrainerState> {
+    let path = ckpt.join(TRAINER_STATE);
+    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_slice(&bytes).with_context(|| format!("malformed {}", path.display()))
+}
+
 /// The best policy of a resumed run is the one its checkpoint holds (a newer file was written
 /// after the checkpoint by the run that crashed).
 fn restore_best_policy(dir: &Path, ckpt: &Path) -> Result<()> {
@@ -265,46 +294,46 @@ fn restore_best_policy(dir: &Path, ckpt: &Path) -> Result<()> {
 /// The metrics row of the log interval that ends now (its accumulators are reset), with the
 /// last update's statistics and the last evaluation's figures.
 pub(crate) fn interval_row(st: &mut TrainerState, updates: u64) -> MetricsRow {
-        let iv = std::mem::take(&mut st.interval);
-        let dt = (st.wall_s - st.last_log_wall).max(1e-9);
-        let s = st.last_stats;
-        let row = MetricsRow {
-            env_steps: st.env_steps,
-            updates,
-            wall_s: st.wall_s,
-            env_steps_per_s: (st.env_steps - st.last_log_steps) as f64 / dt,
-            updates_per_s: (updates - st.last_log_updates) as f64 / dt,
-            reward_mean: iv.reward_sum / iv.steps.max(1) as f64,
-            episode_return: (iv.episodes > 0).then(|| iv.return_sum / iv.episodes as f64),
-            train_error: iv.error_sum / iv.steps.max(1) as f64,
-            critic_loss: s.map(|s| s.critic_loss),
-            actor_loss: s.map(|s| s.actor_loss),
-            alpha: s.map(|s| s.alpha),
-            entropy: s.map(|s| s.entropy),
-            q_mean: s.map(|s| s.q_mean),
-            eval_mean_error: st.last_eval.map(|e| e.0),
-            eval_final_error: st.last_eval.map(|e| e.1),
-            eval_success: st.last_eval.map(|e| e.2),
-            eval_holdable_final_error: st.last_eval_holdable.map(|e| e.0),
-            eval_holdable_success: st.last_eval_holdable.map(|e| e.1),
-            select_score: st.last_select,
-            best_env_steps: st.best.map(|b| b.1),
-            invalid_actions: iv.invalid,
-            time_env_s: st.times.env,
-            time_transfer_s: st.times.transfer,
-            time_actor_s: st.times.actor,
-            time_update_s: st.times.update,
-            time_eval_s: st.times.eval,
-            time_checkpoint_s: st.times.checkpoint,
-            grad_norm: None,
-        };
-        st.last_log_wall = st.wall_s;
-        st.last_log_steps = st.env_steps;
-        st.last_log_updates = updates;
-        row
+    let iv = std::mem::take(&mut st.interval);
+    let dt = (st.wall_s - st.last_log_wall).max(1e-9);
+    let s = st.last_stats;
+    let row = MetricsRow {
+        env_steps: st.env_steps,
+        updates,
+        wall_s: st.wall_s,
+        env_steps_per_s: (st.env_steps - st.last_log_steps) as f64 / dt,
+        updates_per_s: (updates - st.last_log_updates) as f64 / dt,
+        reward_mean: iv.reward_sum / iv.steps.max(1) as f64,
+        episode_return: (iv.episodes > 0).then(|| iv.return_sum / iv.episodes as f64),
+        train_error: iv.error_sum / iv.steps.max(1) as f64,
+        critic_loss: s.map(|s| s.critic_loss),
+        actor_loss: s.map(|s| s.actor_loss),
+        alpha: s.map(|s| s.alpha),
+        entropy: s.map(|s| s.entropy),
+        q_mean: s.map(|s| s.q_mean),
+        eval_mean_error: st.last_eval.map(|e| e.0),
+        eval_final_error: st.last_eval.map(|e| e.1),
+        eval_success: st.last_eval.map(|e| e.2),
+        eval_holdable_final_error: st.last_eval_holdable.map(|e| e.0),
+        eval_holdable_success: st.last_eval_holdable.map(|e| e.1),
+        select_score: st.last_select,
+        best_env_steps: st.best.map(|b| b.1),
+        invalid_actions: iv.invalid,
+        time_env_s: st.times.env,
+        time_transfer_s: st.times.transfer,
+        time_actor_s: st.times.actor,
+        time_update_s: st.times.update,
+        time_eval_s: st.times.eval,
+        time_checkpoint_s: st.times.checkpoint,
+        grad_norm: None,
+    };
+    st.last_log_wall = st.wall_s;
+    st.last_log_steps = st.env_steps;
+    st.last_log_updates = updates;
+    row
 }
 
-pub(crate) fn progress_message(row: &MetricsRow) -> String {
+fn progress_message(row: &MetricsRow) -> String {
     let mut m = format!("reward {:.3}", row.reward_mean);
     if let Some(e) = row.eval_final_error {
         m.push_str(&format!(" | eval final err {:.1} mm", e * 1e3));
@@ -315,7 +344,7 @@ pub(crate) fn progress_message(row: &MetricsRow) -> String {
 
 /// `eval.json` and `eval_steps.csv` of a finished run; `policy_env_steps`: when the exported
 /// (selected) policy was taken, None for the last one.
-pub(crate) fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, updates: u64, policy_env_steps: Option<u64>) -> Result<()> {
+fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, updates: u64, policy_env_steps: Option<u64>) -> Result<()> {
     #[derive(Serialize)]
     struct Out<'a> {
         #[serde(flatten)]

@@ -105,7 +105,9 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     // A terminal weight, so that its term is checked too.
     let cfg_h = ApgConfig { horizon: 60, terminal_steps: 30, ..ApgConfig::default() };
     let pool = pool();
-    let (stats, grads) = rollout_gradient(actor, &s0, &prm, &cfg_h, &pool).unwrap();
+    // Unequal pair weights, so that their part of the gradient is checked too.
+    let pw = [1.0, 2.5, 0.5];
+    let (stats, grads) = rollout_gradient(actor, &s0, &pw, &prm, &cfg_h, &pool).unwrap();
     assert!(stats.grad_norm > 0.0 && stats.grad_norm.is_finite());
     let params = actor.mlp().params();
     // A fixed pseudo-random direction over every parameter (the log-std head included, whose
@@ -132,7 +134,7 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     let h = 1e-3;
     let shifted = |sign: f64| {
         let p: Vec<Tensor> = params.iter().zip(&dirs).map(|(p, d)| (p + d.affine(sign * h, 0.0).unwrap()).unwrap()).collect();
-        rollout_gradient(&with_params(actor, p), &s0, &prm, &cfg_h, &pool).unwrap().0.reward_mean
+        rollout_gradient(&with_params(actor, p), &s0, &pw, &prm, &cfg_h, &pool).unwrap().0.reward_mean
     };
     let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
     assert!(analytic.abs() > 1e-6, "a degenerate direction: {analytic}");
@@ -149,14 +151,14 @@ fn learner_round_trips_bit_exactly() {
     let apg = ApgConfig { horizon: 20, ..ApgConfig::default() };
     let pool = pool();
     let mut a = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 3).unwrap();
-    a.update(&starts(&prm), &prm, &pool).unwrap();
+    a.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("apg.safetensors");
     a.save(&path).unwrap();
     let mut b = ApgLearner::load(&path, &cfg.sac, &apg, &Device::Cpu).unwrap();
     assert_eq!(b.iterations(), 1);
-    let sa = a.update(&starts(&prm), &prm, &pool).unwrap();
-    let sb = b.update(&starts(&prm), &prm, &pool).unwrap();
+    let sa = a.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
+    let sb = b.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
     assert_eq!(sa, sb);
     for (x, y) in a.actor().mlp().params().iter().zip(b.actor().mlp().params()) {
         let (x, y) = (x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), y.flatten_all().unwrap().to_vec1::<f32>().unwrap());
@@ -177,10 +179,11 @@ fn apg_improves_on_the_pd_controller() {
     let pool = pool();
     let mut l = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 0).unwrap();
     let s0: Vec<EnvState> = (0..16u32).map(|i| cspr::env::rng::reset_state(5, i, 0, &prm)).collect();
-    let first = l.update(&s0, &prm, &pool).unwrap();
+    let w = vec![1.0; s0.len()];
+    let first = l.update(&s0, &w, &prm, &pool).unwrap();
     let mut last = first;
     for _ in 0..40 {
-        last = l.update(&s0, &prm, &pool).unwrap();
+        last = l.update(&s0, &w, &prm, &pool).unwrap();
     }
     assert!(
         last.error_mean < 0.95 * first.error_mean,

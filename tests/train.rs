@@ -85,7 +85,8 @@ fn sigkill_then_resume_matches_an_uninterrupted_run() {
     sigkill_then_resume(tmpdir("resume"), RESUME_SETS, SAC_CKPT);
 }
 
-/// The same for analytic policy gradients: 40 rollouts of 64 x 100 steps, a checkpoint every 5.
+/// The same for analytic policy gradients: 20 rollouts of 64 fresh and 32 tail pairs x 100
+/// steps (12800 env steps each, the tail's way in included), a checkpoint every 32000 env steps.
 #[test]
 fn apg_sigkill_then_resume_matches_an_uninterrupted_run() {
     let sets = [
@@ -95,6 +96,8 @@ fn apg_sigkill_then_resume_matches_an_uninterrupted_run() {
         "apg.lr=3e-3",
         "apg.grad_clip=0.01",
         "apg.terminal_steps=100",
+        "apg.tail_envs=32",
+        "apg.tail_weight=4",
         "train.total_env_steps=256000",
         "train.log_interval=6400",
         "train.eval_interval=64000",

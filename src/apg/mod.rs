@@ -67,8 +67,9 @@ fn step_weight(t: usize, cfg: &ApgConfig) -> f64 {
 }
 
 /// The mean reward of `apg.horizon` steps of the deterministic `actor` from each of `starts`
-/// (the last step's reward counted `1 + apg.terminal_steps` times), and its gradient with
-/// respect to the actor's parameters (order of `Mlp::params`).
+/// (the last step's reward counted `1 + apg.terminal_steps` times, start i's rewards
+/// `pair_weights[i]` times), and its gradient with respect to the actor's parameters (order of
+/// `Mlp::params`).
 ///
 /// Forward: `u = tanh(mean(obs(x)))`, `x' = step(x, u)`. Backward, with `lambda = dJ/dx'`:
 /// `dJ/du = dr/du + lambda J_u`, `dJ/dx = dr/dx + lambda J_x + (dJ/dobs) dobs/dx`, where
@@ -78,6 +79,7 @@ fn step_weight(t: usize, cfg: &ApgConfig) -> f64 {
 pub fn rollout_gradient(
     actor: &Actor,
     starts: &[EnvState],
+    pair_weights: &[f64],
     prm: &Params,
     cfg: &ApgConfig,
     pool: &rayon::ThreadPool,
@@ -85,6 +87,7 @@ pub fn rollout_gradient(
     let (horizon, grad_discount) = (cfg.horizon, cfg.grad_discount);
     let n = starts.len();
     ensure!(n > 0 && horizon > 0, "a rollout needs at least one environment and one step");
+    ensure!(pair_weights.len() == n, "{} pair weights for {n} starts", pair_weights.len());
     let mlp = actor.mlp();
     ensure!(mlp.precision() == MatmulPrecision::F32, "analytic gradients need the f32 actor");
     let device = mlp.device().clone();
@@ -96,13 +99,8 @@ pub fn rollout_gradient(
     let mut total_weight = 0.0;
     for t in 0..horizon {
         let weight = step_weight(t, cfg);
-        let obs: Vec<f32> = states
-            .iter()
-            .flat_map(|s| observation(s.p, s.v, s.a, s.target, prm).map(|o| o as f32))
-            .collect();
-        let (head, tape) = mlp.forward_taped(&Tensor::from_vec(obs, (n, OBS_DIM), &device)?)?;
-        let mean = head.squeeze(0)?.narrow(1, 0, ACT_DIM)?.to_vec2::<f32>()?;
-        let actions: Vec<[f64; ACT_DIM]> = mean.iter().map(|m| [f64::from(m[0]).tanh(), f64::from(m[1]).tanh()]).collect();
+        let (head, tape) = mlp.forward_taped(&observations(&states, prm, &device)?)?;
+        let actions = squashed_means(&head)?;
         let live: Vec<_> = pool.install(|| {
             states
                 .par_iter()
@@ -114,6 +112,7 @@ pub fn rollout_gradient(
         for (i, l) in live.iter().enumerate() {
             if let Some((d, _)) = l {
                 states[i] = d.next;
+                let weight = weight * pair_weights[i];
                 reward_sum += weight * d.result.reward;
                 error_sum += weight * d.result.error;
                 total_weight += weight;
@@ -126,7 +125,7 @@ pub fn rollout_gradient(
         }
         records.push(StepRecord { live, actions, tape, weight });
     }
-    ensure!(live_steps > 0, "no environment took a step");
+    ensure!(live_steps > 0 && total_weight > 0.0, "no environment took a weighted step");
     // J = sum weight_t r_t / sum weight_t: the reward derivatives of step t carry w weight_t.
     let w = 1.0 / total_weight;
     let mut lambda = vec![[0.0f64; STATE_DIM]; n];
@@ -138,7 +137,7 @@ pub fn rollout_gradient(
         for i in 0..n {
             let Some((d, _)) = &rec.live[i] else { continue };
             let l = lambda[i].map(|x| x * grad_discount);
-            let rw = w * rec.weight;
+            let rw = w * rec.weight * pair_weights[i];
             let du = add_vjp(d.dreward_daction.map(|r| rw * r), &l, &d.dnext_daction);
             for (j, g) in du.iter().enumerate() {
                 let u = rec.actions[i][j];
@@ -171,6 +170,47 @@ pub fn rollout_gradient(
         invalid_actions: invalid,
     };
     Ok((stats, grads))
+}
+
+/// The actor's observations of `states`, one row each.
+fn observations(states: &[EnvState], prm: &Params, device: &Device) -> Result<Tensor> {
+    let obs: Vec<f32> = states.iter().flat_map(|s| observation(s.p, s.v, s.a, s.target, prm).map(|o| o as f32)).collect();
+    Ok(Tensor::from_vec(obs, (states.len(), OBS_DIM), device)?)
+}
+
+/// The deterministic actions `tanh(mean)` of the actor head's output `(1, n, 2 ACT_DIM)`.
+fn squashed_means(head: &Tensor) -> Result<Vec<[f64; ACT_DIM]>> {
+    let mean = head.squeeze(0)?.narrow(1, 0, ACT_DIM)?.to_vec2::<f32>()?;
+    Ok(mean.iter().map(|m| [f64::from(m[0]).tanh(), f64::from(m[1]).tanh()]).collect())
+}
+
+/// `steps` steps of the deterministic `actor` from `states`, in place, without a gradient (the
+/// way into a later window of the episode). Returns, per state, whether it is still live (not
+/// terminated), and the environment steps taken.
+pub fn advance(actor: &Actor, states: &mut [EnvState], steps: usize, prm: &Params, pool: &rayon::ThreadPool) -> Result<(Vec<bool>, u64)> {
+    let mlp = actor.mlp();
+    let device = mlp.device().clone();
+    let mut alive = vec![true; states.len()];
+    let mut taken = 0u64;
+    for _ in 0..steps {
+        let head = mlp.forward(&observations(states, prm, &device)?)?;
+        let actions = squashed_means(&head)?;
+        taken += pool.install(|| {
+            states
+                .par_iter_mut()
+                .zip(&actions)
+                .zip(&mut alive)
+                .map(|((s, u), a)| {
+                    if !*a {
+                        return 0;
+                    }
+                    *a = !crate::env::action::step(s, *u, prm).terminated;
+                    1u64
+                })
+                .sum::<u64>()
+        });
+    }
+    Ok((alive, taken))
 }
 
 /// `base + v J` for a Jacobian `J` with rows `[M][N]`: the gradient carried back through `J`.
@@ -246,10 +286,10 @@ impl ApgLearner {
         self.lr_scale = s;
     }
 
-    /// One rollout from `starts`, one Adam step on its clipped gradient (not taken if the
+    /// One rollout from `starts` (weighted by `pair_weights`), one Adam step on its clipped gradient (not taken if the
     /// gradient is not finite: the error says so and the learner is unchanged).
-    pub fn update(&mut self, starts: &[EnvState], prm: &Params, pool: &rayon::ThreadPool) -> Result<RolloutStats> {
-        let (stats, grads) = rollout_gradient(&self.actor, starts, prm, &self.cfg, pool)?;
+    pub fn update(&mut self, starts: &[EnvState], pair_weights: &[f64], prm: &Params, pool: &rayon::ThreadPool) -> Result<RolloutStats> {
+        let (stats, grads) = rollout_gradient(&self.actor, starts, pair_weights, prm, &self.cfg, pool)?;
         ensure!(stats.grad_norm.is_finite(), "the gradient is not finite (norm {})", stats.grad_norm);
         // Ascent on the reward: Adam minimises, so it gets -grad, scaled to at most grad_clip.
         let clip = self.cfg.grad_clip;

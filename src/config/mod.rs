@@ -221,6 +221,9 @@ impl Config {
         if !(a.grad_discount > 0.0 && a.grad_discount <= 1.0) {
             return Err(format!("`apg.grad_discount` must be in (0, 1], got {}", a.grad_discount));
         }
+        if !(a.tail_weight.is_finite() && a.tail_weight >= 0.0) {
+            return Err(format!("`apg.tail_weight` must be a finite number >= 0, got {}", a.tail_weight));
+        }
         let e = &self.eval;
         if e.episodes == 0 || e.select_episodes == 0 {
             return Err("`eval.episodes` and `eval.select_episodes` must be at least 1".into());

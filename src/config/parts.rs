@@ -551,10 +551,17 @@ pub struct ApgConfig {
     /// of an episode spent where the rollout ended, exact for a robot at rest there (0: none;
     /// `task.episode_steps - horizon`: the evaluation's whole remaining episode).
     pub terminal_steps: usize,
+    /// Extra rollout pairs that first run `horizon` steps under the actor without a gradient,
+    /// then roll out like the others: windows from later in the episode (where a robot settles,
+    /// or fails to), which fresh pairs never reach (0: none).
+    pub tail_envs: usize,
+    /// Weight of a tail pair's rewards against a fresh pair's 1 (the rest of the episode that
+    /// its window stands for, over the pairs that sample it).
+    pub tail_weight: f64,
 }
 
 impl Default for ApgConfig {
     fn default() -> Self {
-        Self { horizon: 400, lr: 1e-3, grad_clip: 1.0, grad_discount: 1.0, terminal_steps: 0 }
+        Self { horizon: 400, lr: 1e-3, grad_clip: 1.0, grad_discount: 1.0, terminal_steps: 0, tail_envs: 0, tail_weight: 1.0 }
     }
 }

@@ -107,16 +107,31 @@ impl TrainLoop for ApgTrainer {
     fn parts(&mut self) -> LoopParts<'_> {
         LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
     }
-    /// One iteration: fresh pairs, one rollout, one Adam step.
+    /// One iteration: fresh pairs (and tail pairs), one rollout, one Adam step.
     fn iterate(&mut self) -> Result<()> {
         let t0 = Instant::now();
         let n = self.cfg.train.num_envs;
         let episode = u32::try_from(self.st.iterations).context("more iterations than the reset RNG's episodes")?;
-        let starts: Vec<_> = (0..n as u32).map(|i| rng::reset_state(self.cfg.train.seed, i, episode, &self.prm)).collect();
+        let draw = |envs: std::ops::Range<usize>| -> Vec<_> {
+            envs.map(|i| rng::reset_state(self.cfg.train.seed, i as u32, episode, &self.prm)).collect()
+        };
+        let mut starts = draw(0..n);
+        let mut weights = vec![1.0; n];
+        // Tail pairs: their own fresh pairs (environments n.. of the reset RNG), one horizon on.
+        let apg = &self.cfg.apg;
+        let mut warmup_steps = 0;
+        if apg.tail_envs > 0 {
+            let mut tail = draw(n..n + apg.tail_envs);
+            let (alive, taken) = crate::apg::advance(self.learner.actor(), &mut tail, apg.horizon, &self.prm, &self.pool)?;
+            warmup_steps = taken;
+            let live: Vec<_> = tail.into_iter().zip(alive).filter_map(|(s, a)| a.then_some(s)).collect();
+            weights.extend(std::iter::repeat_n(apg.tail_weight, live.len()));
+            starts.extend(live);
+        }
         self.learner.set_lr_scale(lr_scale(&self.cfg.train, self.st.env_steps));
         let stats = self
             .learner
-            .update(&starts, &self.prm, &self.pool)
+            .update(&starts, &weights, &self.prm, &self.pool)
             .with_context(|| format!("iteration {} at env step {}", self.st.iterations + 1, self.st.env_steps))?;
         let iv = &mut self.st.interval;
         iv.reward_sum += stats.reward_mean * stats.steps as f64;
@@ -124,7 +139,7 @@ impl TrainLoop for ApgTrainer {
         iv.steps += stats.steps;
         iv.invalid += stats.invalid_actions;
         self.last_objective = Some((stats.reward_mean, stats.grad_norm));
-        self.st.env_steps += stats.steps;
+        self.st.env_steps += stats.steps + warmup_steps;
         self.st.iterations += 1;
         self.st.times.update += t0.elapsed().as_secs_f64();
         Ok(())

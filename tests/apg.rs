@@ -1,8 +1,10 @@
 //! Analytic policy gradients: the step Jacobian against the closed form of the paper's Euler
 //! step, the rollout gradient against finite differences of the rollout itself, the learner's
-//! save/load round trip, and learning (the objective improves on fixed pairs).
+//! way into tail windows against the policy's rollout, the save/load round trip, and learning (the objective improves on fixed pairs).
 use candle_core::{Device, Tensor};
-use cspr::apg::{rollout_gradient, ApgLearner};
+use cspr::apg::{advance, rollout_gradient, ApgLearner};
+use cspr::config::Backend;
+use cspr::rollout::{rollout, Drive};
 use cspr::config::{ActionMode, Activation, ApgConfig, Config, Integrator, Observation};
 use cspr::env::dynamics::{cable_units, EnvState, Params, V2};
 use cspr::env::jacobian::{observation_jacobian, step_derivatives};
@@ -140,6 +142,26 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     assert!(analytic.abs() > 1e-6, "a degenerate direction: {analytic}");
     let rel = (analytic - numeric).abs() / numeric.abs();
     assert!(rel < 0.02, "directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+}
+
+/// The way into a tail window is the policy's own episode: `advance` from a start reaches the
+/// state of `cspr rollout`'s deterministic policy after as many steps.
+#[test]
+fn advance_follows_the_policys_rollout() {
+    let cfg = smooth_task();
+    let prm = Params::from_config(&cfg);
+    let learner = ApgLearner::new(&cfg.sac, &ApgConfig::default(), &Device::Cpu, 11).unwrap();
+    let (start, target) = ([0.5, 0.0], [0.62, 0.05]);
+    let steps = 80;
+    let mut states = vec![cspr::env::rng::start_state(V2::from(start), V2::from(target), 0, &prm)];
+    let (alive, taken) = advance(learner.actor(), &mut states, steps, &prm, &pool()).unwrap();
+    assert_eq!((alive, taken), (vec![true], steps as u64));
+    let drive = Drive::Policy { actor: learner.actor(), device: &Device::Cpu };
+    let rows = rollout(&cfg, Backend::Cpu, start, target, steps as u32, &drive).unwrap();
+    let last = rows.last().unwrap();
+    // The rollout reports positions through the f32 observation.
+    assert!((last.p - states[0].p).norm() < 1e-5, "advance at {:?}, the rollout at {:?}", states[0].p, last.p);
+    assert!((last.p - V2::from(start)).norm() > 1e-3, "the policy did not move");
 }
 
 /// A saved learner loads to the same parameters, optimizer state and counters, and both then

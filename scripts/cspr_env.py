@@ -29,7 +29,7 @@ DEFAULTS = {
              "k1": 1.0, "k2": 1.0, "k3": 1.0, "k4": 10.0, "start_box": PAPER_BOX, "target_box": PAPER_BOX,
              "workspace": "walls", "walls": {"x": [0.005, 1.5], "y": [-0.6, 0.6]}, "k_distance": 0.0,
              "k_rate": 0.0, "free_box": {"x": [-3.0, 3.0], "y": [-3.0, 3.0]}, "terminate_penalty": 100.0,
-             "observation": "paper", "action": "absolute", "residual_scale": 1.0, "residual_fade": 0.0,
+             "observation": "paper", "action": "absolute", "residual_scale": 1.0, "residual_fade": 0.0, "residual_fade_speed": 0.0,
              "obs_error_scale": 1.0},
     "sac": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "activation": "relu",
             "log_std_min": -20.0, "log_std_max": 2.0, "gamma": 0.99, "n_step": 1, "tau": 0.005, "lr_actor": 1e-4,

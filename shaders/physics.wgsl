@@ -53,6 +53,10 @@ struct Params {
     k_distance: f32,
     k_rate: f32,
     residual_fade: f32,
+    residual_fade_speed: f32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 // Below this cable length the unit vector is taken as zero (the mass sits on the anchor).
@@ -227,11 +231,15 @@ fn pd_residual_base(p: vec2f, v: vec2f, p_d: vec2f) -> vec2f {
     return allocate(p, pd_desired_acceleration(p, v, p_d));
 }
 
-// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade), through
-// a select: a branch on the uniform alone is what lavapipe inlines (tests/gpu_wgsl_rules.rs).
+// The residual's fade near the target and at low speed (src/env/action.rs), each factor 1 where
+// its parameter is 0, through selects: a branch on the uniform alone is what lavapipe inlines
+// (tests/gpu_wgsl_rules.rs).
 fn residual_fade_factor(s: EnvState) -> f32 {
     let eps = length(s.p_d - s.p);
-    return select(1.0, eps / (eps + prm.residual_fade), prm.residual_fade > 0.0);
+    let speed = length(s.v);
+    let near = select(1.0, eps / (eps + prm.residual_fade), prm.residual_fade > 0.0);
+    let moving = select(1.0, speed / (speed + prm.residual_fade_speed), prm.residual_fade_speed > 0.0);
+    return near * moving;
 }
 
 // Tensions (N) for a sanitized normalized action at state s, per `task.action` (src/env/action.rs).

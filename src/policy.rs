@@ -57,6 +57,7 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     m.insert("t_hi".into(), format!("{:?}", r.t_hi()));
     m.insert("residual_scale".into(), format!("{:?}", t.residual_scale));
     m.insert("residual_fade".into(), format!("{:?}", t.residual_fade));
+    m.insert("residual_fade_speed".into(), format!("{:?}", t.residual_fade_speed));
     m.insert("pd_kp".into(), format!("{:?}", cfg.control.omega_n * cfg.control.omega_n));
     m.insert("pd_kd".into(), format!("{:?}", 2.0 * cfg.control.zeta * cfg.control.omega_n));
     m.insert("anchor1".into(), arr(r.anchor1));

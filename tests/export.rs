@@ -168,10 +168,12 @@ fn documented_closed_loop(bytes: &[u8], start: [f64; 2], target: [f64; 2], steps
             return act.map(|a| t_hi / 2.0 * (a + 1.0));
         }
         let e = units(p);
-        // The fade near the target: eps / (eps + residual_fade), 1 without one.
+        // The fades near the target, eps / (eps + residual_fade), and at low speed,
+        // |v| / (|v| + residual_fade_speed), each 1 without its parameter.
         let eps = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2)).sqrt();
-        let fade = num("residual_fade");
-        let k = num("residual_scale") * t_hi / 2.0 * if fade > 0.0 { eps / (eps + fade) } else { 1.0 };
+        let speed = (v[0] * v[0] + v[1] * v[1]).sqrt();
+        let fade = |x: f64, key: &str| if num(key) > 0.0 { x / (x + num(key)) } else { 1.0 };
+        let k = num("residual_scale") * t_hi / 2.0 * fade(eps, "residual_fade") * fade(speed, "residual_fade_speed");
         if s("action") == "pd_accel_residual" {
             // The residual on the PD's acceleration, then the allocation: f = m (a_pd + k / m a - g).
             let (kp, kd) = (num("pd_kp"), num("pd_kd"));
@@ -251,6 +253,7 @@ fn the_documented_closed_loop_matches_cspr_rollout() {
     pd.task.action = cspr::config::ActionMode::PdResidual;
     pd.task.residual_scale = 0.2;
     pd.task.residual_fade = 0.05;
+    pd.task.residual_fade_speed = 0.1;
     pd.control.omega_n = 12.0;
     pd.control.zeta = 0.8;
     let mut accel = pd.clone();

@@ -331,6 +331,9 @@ fn other_task_modes() {
         cfg.task.k_distance = if around_pd { 0.5 } else { 0.0 };
         cfg.task.k_rate = if action == ActionMode::PdResidual { 0.05 } else { 0.0 };
         cfg.task.residual_fade = if around_pd { 0.02 } else { 0.0 };
+        // The speed fade where no rate penalty amplifies f32's tension rounding (both modes share
+        // the fade).
+        cfg.task.residual_fade_speed = if action == ActionMode::PdAccelResidual { 0.1 } else { 0.0 };
         cfg.robot.tension_mapping = TensionMapping::Half;
         let mut g = GpuEnv::with_context(ctx.clone(), &cfg, N, GpuEnvOptions::default()).expect("gpu env");
         let mut c = CpuEnv::new(&cfg, N).expect("cpu env");

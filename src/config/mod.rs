@@ -139,6 +139,9 @@ impl Config {
         if !(t.residual_fade.is_finite() && t.residual_fade >= 0.0) {
             return Err(format!("`task.residual_fade` must be a finite number >= 0, got {}", t.residual_fade));
         }
+        if !(t.residual_fade_speed.is_finite() && t.residual_fade_speed >= 0.0) {
+            return Err(format!("`task.residual_fade_speed` must be a finite number >= 0, got {}", t.residual_fade_speed));
+        }
         if !(t.obs_error_scale > 0.0) {
             return Err("`task.obs_error_scale` must be positive".into());
         }

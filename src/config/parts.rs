@@ -167,6 +167,10 @@ pub struct TaskConfig {
     /// eps / (eps + residual_fade), eps = |p_d - p| in m (0: no fade). With `pd_residual` the
     /// controller alone holds the target, so a small bias of the policy cannot cost precision.
     pub residual_fade: f64,
+    /// Fades the residual also at low speed: its scale times |v| / (|v| + residual_fade_speed),
+    /// |v| in m/s (0: no such fade). At rest, wherever that is (a target the cables cannot hold
+    /// included), the base controller alone decides; in motion the residual keeps its authority.
+    pub residual_fade_speed: f64,
     /// Factor on p_d - p in the relative observation.
     pub obs_error_scale: f64,
 }
@@ -195,6 +199,7 @@ impl Default for TaskConfig {
             action: ActionMode::Absolute,
             residual_scale: 1.0,
             residual_fade: 0.0,
+            residual_fade_speed: 0.0,
             obs_error_scale: 1.0,
         }
     }

@@ -24,14 +24,12 @@ pub fn pd_residual_base(s: &EnvState, prm: &Params) -> [f64; 2] {
     allocate(s, pd_desired_acceleration(s, prm), prm)
 }
 
-/// The residual's fade near the target, eps / (eps + residual_fade) (1 without a fade).
+/// The residual's fade near the target and at low speed:
+/// eps / (eps + residual_fade) x |v| / (|v| + residual_fade_speed), each factor 1 where its
+/// parameter is 0.
 pub fn residual_fade_factor(s: &EnvState, prm: &Params) -> f64 {
-    if prm.residual_fade > 0.0 {
-        let eps = (s.target - s.p).norm();
-        eps / (eps + prm.residual_fade)
-    } else {
-        1.0
-    }
+    let fade = |x: f64, scale: f64| if scale > 0.0 { x / (x + scale) } else { 1.0 };
+    fade((s.target - s.p).norm(), prm.residual_fade) * fade(s.v.norm(), prm.residual_fade_speed)
 }
 
 /// Tensions (N) for a sanitized normalized action at state `s`, per `task.action`:

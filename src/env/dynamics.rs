@@ -42,6 +42,8 @@ pub struct Params {
     pub residual_scale: f64,
     /// `task.residual_fade` (m).
     pub residual_fade: f64,
+    /// `task.residual_fade_speed` (m/s).
+    pub residual_fade_speed: f64,
     pub obs_error_scale: f64,
     /// Gains of the PD controller (`control`): Kp = omega_n^2, Kd = 2 zeta omega_n; the
     /// `pd_residual` action adds to its tensions.
@@ -80,6 +82,7 @@ impl Params {
             action: t.action,
             residual_scale: t.residual_scale,
             residual_fade: t.residual_fade,
+            residual_fade_speed: t.residual_fade_speed,
             obs_error_scale: t.obs_error_scale,
             pd_kp: cfg.control.omega_n * cfg.control.omega_n,
             pd_kd: 2.0 * cfg.control.zeta * cfg.control.omega_n,

@@ -53,6 +53,12 @@ pub struct GpuParams {
     pub k_rate: f32,
     /// `task.residual_fade`.
     pub residual_fade: f32,
+    /// `task.residual_fade_speed`.
+    pub residual_fade_speed: f32,
+    /// To the uniform's 16-byte multiple.
+    pub pad0: u32,
+    pub pad1: u32,
+    pub pad2: u32,
 }
 
 /// Field names and offsets of [`GpuParams`], for the layout test.
@@ -64,7 +70,7 @@ pub fn gpu_params_offsets() -> Vec<(&'static str, usize)> {
         anchor1, anchor2, gravity, mass, inv_mass, t_hi, t_scale, dt, half_dt, half_dt_sq, sixth_dt,
         terminate_penalty, residual_scale, k, start_lo, start_span, target_lo, target_span, walls_lo,
         walls_hi, walls_centre, inv_g_norm, n, episode_steps, seed_lo, seed_hi, aux, kp, kd, ref_time,
-        inv_ref_time, obs_error_scale, k_distance, k_rate, residual_fade,
+        inv_ref_time, obs_error_scale, k_distance, k_rate, residual_fade, residual_fade_speed, pad0, pad1, pad2,
     )
 }
 
@@ -118,6 +124,10 @@ impl GpuParams {
             k_distance: prm.k_distance as f32,
             k_rate: prm.k_rate as f32,
             residual_fade: prm.residual_fade as f32,
+            residual_fade_speed: prm.residual_fade_speed as f32,
+            pad0: 0,
+            pad1: 0,
+            pad2: 0,
         };
         g.set_control(&ctrl);
         g

@@ -120,6 +120,28 @@ fn apg_sigkill_then_resume_matches_an_uninterrupted_run() {
 }
 
 /// With n-step returns the transitions held back at the kill are in the checkpoint.
+/// A checkpoint's `trainer.json` carries f64s (the last evaluation among them) that a resumed run
+/// writes to its metrics again: every one must parse back to its own bits. (serde_json's default
+/// parser can be one ulp off; a resume then logged 0.09110204283641904 for ...905.)
+#[test]
+fn checkpoint_json_round_trips_every_f64_bit_for_bit() {
+    let mut x = 0x9E37_79B9_7F4A_7C15u64;
+    for i in 0..20_000 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        // Uniform bits (every exponent) and values in [0, 1) like errors and rates.
+        let v = if i % 2 == 0 { f64::from_bits(x) } else { (x >> 11) as f64 / (1u64 << 53) as f64 };
+        if !v.is_finite() {
+            continue;
+        }
+        let back: f64 = serde_json::from_str(&serde_json::to_string(&v).unwrap()).unwrap();
+        assert_eq!(back.to_bits(), v.to_bits(), "{v:e} came back as {back:e}");
+    }
+    let v = 0.09110204283641905f64;
+    assert_eq!(serde_json::from_str::<f64>(&serde_json::to_string(&v).unwrap()).unwrap().to_bits(), v.to_bits());
+}
+
 #[test]
 fn sigkill_then_resume_with_n_step_returns_matches_an_uninterrupted_run() {
     let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["sac.n_step=3"]).collect();

@@ -113,11 +113,7 @@ impl Config {
             ("control.reference_time", self.control.reference_time),
             ("eval.success_threshold", self.eval.success_threshold),
         ];
-        for (name, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("`{name}` must be a positive finite number, got {v}"));
-            }
-        }
+        require(&positive, Bound::Positive)?;
         let finite = [
             ("robot.anchor1", r.anchor1.to_vec()),
             ("robot.anchor2", r.anchor2.to_vec()),
@@ -133,15 +129,12 @@ impl Config {
                 return Err(format!("`{name}` must be finite"));
             }
         }
-        if !(self.sac.actor_out_init_scale.is_finite() && self.sac.actor_out_init_scale >= 0.0) {
-            return Err(format!("`sac.actor_out_init_scale` must be a finite number >= 0, got {}", self.sac.actor_out_init_scale));
-        }
-        if !(t.residual_fade.is_finite() && t.residual_fade >= 0.0) {
-            return Err(format!("`task.residual_fade` must be a finite number >= 0, got {}", t.residual_fade));
-        }
-        if !(t.residual_fade_speed.is_finite() && t.residual_fade_speed >= 0.0) {
-            return Err(format!("`task.residual_fade_speed` must be a finite number >= 0, got {}", t.residual_fade_speed));
-        }
+        let non_negative = [
+            ("sac.actor_out_init_scale", self.sac.actor_out_init_scale),
+            ("task.residual_fade", t.residual_fade),
+            ("task.residual_fade_speed", t.residual_fade_speed),
+        ];
+        require(&non_negative, Bound::NonNegative)?;
         if !(t.obs_error_scale > 0.0) {
             return Err("`task.obs_error_scale` must be positive".into());
         }
@@ -215,18 +208,12 @@ impl Config {
         if a.horizon == 0 {
             return Err("`apg.horizon` must be at least 1".into());
         }
-        if !(a.lr.is_finite() && a.lr > 0.0) {
-            return Err(format!("`apg.lr` must be a positive finite number, got {}", a.lr));
-        }
-        if !(a.grad_clip.is_finite() && a.grad_clip >= 0.0) {
-            return Err(format!("`apg.grad_clip` must be a finite number >= 0, got {}", a.grad_clip));
-        }
+        require(&[("apg.lr", a.lr)], Bound::Positive)?;
+        require(&[("apg.grad_clip", a.grad_clip)], Bound::NonNegative)?;
         if !(a.grad_discount > 0.0 && a.grad_discount <= 1.0) {
             return Err(format!("`apg.grad_discount` must be in (0, 1], got {}", a.grad_discount));
         }
-        if !(a.tail_weight.is_finite() && a.tail_weight >= 0.0) {
-            return Err(format!("`apg.tail_weight` must be a finite number >= 0, got {}", a.tail_weight));
-        }
+        require(&[("apg.tail_weight", a.tail_weight)], Bound::NonNegative)?;
         let e = &self.eval;
         if e.episodes == 0 || e.select_episodes == 0 {
             return Err("`eval.episodes` and `eval.select_episodes` must be at least 1".into());
@@ -239,6 +226,25 @@ impl Config {
         }
         Ok(())
     }
+}
+
+/// What [`require`] asks of a number, besides being finite.
+#[derive(Clone, Copy)]
+enum Bound {
+    Positive,
+    NonNegative,
+}
+
+/// `Err` naming the first of `fields` (config key, value) that is not finite or not within `bound`.
+fn require(fields: &[(&str, f64)], bound: Bound) -> Result<(), String> {
+    for &(name, v) in fields {
+        match bound {
+            Bound::Positive if !(v.is_finite() && v > 0.0) => return Err(format!("`{name}` must be a positive finite number, got {v}")),
+            Bound::NonNegative if !(v.is_finite() && v >= 0.0) => return Err(format!("`{name}` must be a finite number >= 0, got {v}")),
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// Fields whose default is absent (`Option`) and may be set although the written TOML lacks them.

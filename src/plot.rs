@@ -206,30 +206,7 @@ where
     DB::ErrorType: 'static,
 {
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e}");
-    let pts = bands.iter().flat_map(|b| b.2.iter());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, m, s) in pts {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        let (lo, hi) = ((m - s) * y_scale, (m + s) * y_scale);
-        if log_y {
-            if m > 0.0 {
-                y0 = y0.min((m * y_scale).max(1e-6));
-                y1 = y1.max(hi);
-            }
-        } else {
-            y0 = y0.min(lo);
-            y1 = y1.max(hi);
-        }
-    }
-    if !(x0 < x1) {
-        x0 = 0.0;
-        x1 = x1.max(1.0);
-    }
-    if !(y0 < y1) {
-        y0 = if log_y { 1e-3 } else { 0.0 };
-        y1 = y0 + 1.0;
-    }
+    let (x0, x1, y0, y1) = axis_range(bands, log_y, y_scale);
     let pad = if log_y { 0.0 } else { 0.05 * (y1 - y0) };
     let big_x = x1 >= 1000.0;
     let mut builder = ChartBuilder::on(area);
@@ -314,9 +291,54 @@ fn trim(v: f64) -> String {
     if s == "-0" { "0".into() } else { s.to_string() }
 }
 
+/// The axes' extent (x0, x1, y0, y1) over every band's mean ± std, y times `y_scale`. On a log
+/// axis the floor is the lowest positive lower edge (mean - std), so that the spread below the
+/// lowest curve is drawn; where a band reaches zero or below, its mean stands in for its edge.
+fn axis_range(bands: &[Band], log_y: bool, y_scale: f64) -> (f64, f64, f64, f64) {
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, m, s) in bands.iter().flat_map(|b| b.2.iter()) {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        let (lo, hi) = ((m - s) * y_scale, (m + s) * y_scale);
+        if log_y {
+            if m > 0.0 {
+                let floor = if lo > 0.0 { lo } else { m * y_scale };
+                y0 = y0.min(floor.max(1e-6));
+                y1 = y1.max(hi);
+            }
+        } else {
+            y0 = y0.min(lo);
+            y1 = y1.max(hi);
+        }
+    }
+    if !(x0 < x1) {
+        x0 = 0.0;
+        x1 = x1.max(1.0);
+    }
+    if !(y0 < y1) {
+        y0 = if log_y { 1e-3 } else { 0.0 };
+        y1 = y0 + 1.0;
+    }
+    (x0, x1, y0, y1)
+}
+
 #[cfg(test)]
 mod tests {
-    use super::log_ticks;
+    use super::{axis_range, log_ticks};
+
+    #[test]
+    fn a_log_axis_reaches_down_to_the_lowest_positive_band_edge() {
+        // Band a: mean 0.05 m, std 0.02 (lower edge 30 mm); band b reaches below zero, so its
+        // mean (100 mm) stands in for its edge.
+        let a = ("a".to_string(), 3, vec![(0.0, 0.05, 0.02), (1.0, 0.06, 0.02)]);
+        let b = ("b".to_string(), 3, vec![(0.0, 0.1, 0.3), (1.0, 0.1, 0.3)]);
+        let (x0, x1, y0, y1) = axis_range(&[a.clone(), b], true, 1e3);
+        assert_eq!((x0, x1), (0.0, 1.0));
+        assert!((y0 - 30.0).abs() < 1e-9, "floor {y0}");
+        assert!((y1 - 400.0).abs() < 1e-9, "top {y1}");
+        let (_, _, y0, y1) = axis_range(&[a], false, 1e3);
+        assert!((y0 - 30.0).abs() < 1e-9 && (y1 - 80.0).abs() < 1e-9);
+    }
 
     #[test]
     fn log_ticks_are_one_two_five_per_decade_inside_the_range() {

@@ -74,6 +74,22 @@ pub struct MetricsRow {
     pub grad_norm: Option<f64>,
 }
 
+/// The distinct evaluations in a run's log, `(env steps, final error m)` in order. A row carries
+/// the latest evaluation until the next one, so an evaluation is the first row at which
+/// `eval_final_error` or the cumulative `time_eval_s` changes.
+pub fn evaluations(rows: &[MetricsRow]) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    let mut prev: Option<(f64, f64)> = None;
+    for r in rows {
+        let Some(e) = r.eval_final_error.filter(|e| e.is_finite()) else { continue };
+        if prev != Some((e, r.time_eval_s)) {
+            out.push((r.env_steps as f64, e));
+            prev = Some((e, r.time_eval_s));
+        }
+    }
+    out
+}
+
 pub struct MetricsLog {
     path: PathBuf,
     writer: csv::Writer<File>,
@@ -124,4 +140,28 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
         }
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(env_steps: u64, eval: Option<f64>, time_eval_s: f64) -> MetricsRow {
+        MetricsRow { env_steps, eval_final_error: eval, time_eval_s, ..Default::default() }
+    }
+
+    #[test]
+    fn an_evaluation_carried_over_rows_counts_once_at_its_first_row() {
+        let rows = [
+            row(4000, None, 0.0),
+            row(8000, Some(0.5), 1.0),
+            row(12000, Some(0.5), 1.0),
+            row(16000, Some(0.3), 2.0),
+            row(20000, Some(0.3), 2.0),
+            // The same error again, but a new evaluation (its time adds up).
+            row(24000, Some(0.3), 3.0),
+            row(28000, Some(f64::NAN), 4.0),
+        ];
+        assert_eq!(evaluations(&rows), vec![(8000.0, 0.5), (16000.0, 0.3), (24000.0, 0.3)]);
+    }
 }

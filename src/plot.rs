@@ -18,6 +18,8 @@ pub struct RunCurves {
     pub reward: Vec<(f64, f64)>,
     /// (time s, mean error m) of the final evaluation.
     pub eval_error: Vec<(f64, f64)>,
+    /// (env steps, final error m) of each evaluation during training.
+    pub evals: Vec<(f64, f64)>,
     /// `seed` in its run.json.
     pub seed: Option<u64>,
     /// The last row of metrics.csv (None: no rows).
@@ -46,6 +48,7 @@ pub fn load_run(dir: &Path) -> Result<RunCurves> {
     }
     let mut rows = read_metrics(&metrics)?;
     let reward = rows.iter().map(|r| (r.env_steps as f64, r.reward_mean)).collect();
+    let evals = crate::metrics::evaluations(&rows);
     let mut eval_error = vec![];
     let steps = dir.join("eval_steps.csv");
     if steps.exists() {
@@ -65,6 +68,7 @@ pub fn load_run(dir: &Path) -> Result<RunCurves> {
         group: group_of(dir, info.as_ref()),
         reward,
         eval_error,
+        evals,
         seed: info.as_ref().and_then(|v| v.get("seed")).and_then(|s| s.as_u64()),
         last: rows.pop(),
     })

@@ -4,7 +4,8 @@
 use std::path::Path;
 
 /// A run directory as the trainer leaves it (the files the report reads), with a reward curve
-/// of `rows` rows and a final error of `final_error` m.
+/// of `rows` rows, an evaluation at every second row (row i: `final_error` + 0.1 / (i + 1) m,
+/// carried over to the next row as the trainer does) and a final error of `final_error` m.
 fn fake_run(dir: &Path, group: &str, seed: u64, final_error: f64, rows: usize) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join("run.json"), serde_json::json!({ "group": group, "seed": seed }).to_string()).unwrap();
@@ -15,6 +16,8 @@ fn fake_run(dir: &Path, group: &str, seed: u64, final_error: f64, rows: usize) {
             updates: 4000 * i as u64,
             wall_s: 10.0 * (i + 1) as f64,
             reward_mean: -1.0 + i as f64 / rows as f64 + 0.01 * seed as f64,
+            eval_final_error: (i >= 1).then(|| final_error + 0.1 / (((i - 1) | 1) + 1) as f64),
+            time_eval_s: (i as u64).div_ceil(2) as f64,
             ..Default::default()
         };
         w.serialize(&row).unwrap();
@@ -45,7 +48,7 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     let spec = root.path().join("spec.toml");
     std::fs::write(
         &spec,
-        "[curves]\nsmooth = 1\nat = [8000, 1000000]\n\n[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
+        "[curves]\nsmooth = 1\nat = [8000, 1000000]\ntail_steps = 20000\n\n[[figure]]\nname = \"fig-reward\"\nkind = \"reward\"\ntitle = \"reward\"\ngroups = [\"paper-a\", \"paper-b\", \"paper-missing\"]\nsmooth = 3\n\n\
          [[figure]]\nname = \"fig-error\"\nkind = \"error\"\ntitle = \"error\"\ngroups = [\"paper-a\"]\n\n\
          [[figure]]\nname = \"fig-empty\"\nkind = \"error\"\ntitle = \"nothing yet\"\ngroups = [\"paper-missing\"]\n",
     )
@@ -88,8 +91,15 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     assert!((c["at"][0][1].as_f64().unwrap() - (-0.9 + 0.01)).abs() < 1e-12);
     assert!((c["at"][0][2].as_f64().unwrap() - 0.01 * (2.0f64 / 3.0).sqrt()).abs() < 1e-12);
     assert_eq!(c["at"][1][3], 0, "no run reaches 1M steps");
+    // Evaluations at rows 1, 3, 5, 7, 9 (8k, 16k, ..., 40k steps); the last 20k steps hold rows 5,
+    // 7 and 9, so each run's tail is its final error + 0.1 (1/6 + 1/8 + 1/10) / 3.
+    let tail = 0.1 * (1.0 / 6.0 + 1.0 / 8.0 + 1.0 / 10.0) / 3.0;
+    assert_eq!(a["tail_runs"], 3);
+    assert!((a["tail_final_error_mean"].as_f64().unwrap() - (0.20 + tail)).abs() < 1e-12);
+    assert!((a["tail_final_error_std"].as_f64().unwrap() - want_std).abs() < 1e-12);
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("reward at 8k") && md.contains("converged at"), "{md}");
+    assert!(md.contains("final error over the last 20k steps") && md.contains(&format!("{:.1} ±", 1e3 * (0.20 + tail))), "{md}");
 }
 
 #[test]
@@ -135,6 +145,8 @@ fn a_peers_run_with_fewer_metrics_columns_is_read_and_drawn_beside_cspr_runs() {
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let peer_group = s["groups"].as_array().unwrap().iter().find(|g| g["group"] == "sb3-paper-a").expect("the peer's group");
     assert_eq!(peer_group["runs"], 1);
+    // The peer logs no evaluation during training: its final one (eval.json) is the tail.
+    assert_eq!(peer_group["tail_final_error_mean"].as_f64(), Some(0.30));
     assert!(out.join("vs.png").exists());
 }
 

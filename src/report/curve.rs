@@ -16,7 +16,8 @@ pub struct CurveSpec {
     /// "Converged": the first step at which the smoothed reward has gone this fraction of the way
     /// from its first to its last value.
     pub converged_fraction: f64,
-    /// The spread of the unsmoothed reward over the last this many env steps.
+    /// The spread of the unsmoothed reward, and the mean of the evaluations' final error, over
+    /// the last this many env steps.
     pub tail_steps: u64,
 }
 
@@ -66,11 +67,21 @@ pub fn max_drop_from(c: &[(f64, f64)], from: usize) -> f64 {
     drop
 }
 
+/// The values whose step lies within the last `steps` env steps of the curve.
+fn tail(c: &[(f64, f64)], steps: u64) -> Vec<f64> {
+    let Some(end) = c.last().map(|p| p.0) else { return Vec::new() };
+    c.iter().filter(|p| p.0 > end - steps as f64).map(|p| p.1).collect()
+}
+
 /// Standard deviation of the values whose step lies within the last `steps` env steps.
 pub fn tail_std(c: &[(f64, f64)], steps: u64) -> f64 {
-    let Some(end) = c.last().map(|p| p.0) else { return f64::NAN };
-    let tail: Vec<f64> = c.iter().filter(|p| p.0 > end - steps as f64).map(|p| p.1).collect();
-    mean_std(&tail).1
+    mean_std(&tail(c, steps)).1
+}
+
+/// Mean of the values whose step lies within the last `steps` env steps (NaN for an empty curve):
+/// of a run's evaluations, a final error less at the mercy of where the last one happens to fall.
+pub fn tail_mean(c: &[(f64, f64)], steps: u64) -> f64 {
+    mean_std(&tail(c, steps)).0
 }
 
 /// All of one curve's statistics; None for an empty curve.
@@ -128,6 +139,16 @@ mod tests {
         let c = curve(&[100.0, -100.0, 1.0, 3.0, 1.0, 3.0]);
         assert_eq!(tail_std(&c, 4000), 1.0);
         assert!(tail_std(&c, 6000) > 10.0);
+    }
+
+    #[test]
+    fn the_tail_mean_averages_only_the_last_steps() {
+        // Evaluations every 20k steps: the last 50k steps hold 160k, 180k and 200k.
+        let evals: Vec<(f64, f64)> = (1..=10).map(|i| (20000.0 * i as f64, 1.0 / i as f64)).collect();
+        let want = (1.0 / 8.0 + 1.0 / 9.0 + 1.0 / 10.0) / 3.0;
+        assert!((tail_mean(&evals, 50_000) - want).abs() < 1e-15);
+        assert_eq!(tail_mean(&evals, 1), 0.1);
+        assert!(tail_mean(&[], 50_000).is_nan());
     }
 
     #[test]

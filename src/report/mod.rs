@@ -12,7 +12,7 @@
 //! the training-reward curve statistics of `curve` (the spec's `[curves]`).
 pub mod curve;
 
-use curve::{curve_stats, CurveSpec, CurveStats};
+use curve::{curve_stats, tail_mean, CurveSpec, CurveStats};
 use crate::plot::{band, figure, mean_std, Band, Panel};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -78,6 +78,9 @@ pub struct RunResult {
     pub success: f64,
     pub holdable_final_error: f64,
     pub holdable_success: f64,
+    /// Mean final error (m) of the evaluations within the run's last `CurveSpec::tail_steps`
+    /// env steps, the final evaluation included.
+    pub tail_final_error: f64,
     /// Statistics of the training-reward curve (None: no rows).
     pub curve: Option<CurveStats>,
     /// Training reward per log row: (env steps, mean reward per step).
@@ -123,19 +126,28 @@ pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
         v.as_f64().with_context(|| format!("{}: `{what}` missing", eval_path.display()))
     };
     let last = curves.last.as_ref().with_context(|| format!("{}: metrics.csv has no rows", dir.display()))?;
+    let env_steps = e["env_steps"].as_u64().unwrap_or(last.env_steps);
+    let final_error = num(&e["all"]["final_error"], "all.final_error")?;
+    // The final evaluation closes the series where the log's last row was written before it (a
+    // peer's log; cspr's last row carries it already).
+    let mut evals = curves.evals.clone();
+    if evals.last().is_none_or(|p| p.0 < env_steps as f64) {
+        evals.push((env_steps as f64, final_error));
+    }
     Ok(RunResult {
         dir: dir.to_path_buf(),
         group: curves.group.clone(),
         seed: curves.seed,
-        env_steps: e["env_steps"].as_u64().unwrap_or(last.env_steps),
+        env_steps,
         updates: e["updates"].as_u64().unwrap_or(last.updates),
         wall_s: e["wall_s"].as_f64().unwrap_or(last.wall_s),
-        final_error: num(&e["all"]["final_error"], "all.final_error")?,
+        final_error,
         final_error_median: num(&e["all"]["final_error_median"], "all.final_error_median")?,
         mean_error: num(&e["all"]["mean_error"], "all.mean_error")?,
         success: num(&e["all"]["success_rate"], "all.success_rate")?,
         holdable_final_error: num(&e["holdable"]["final_error"], "holdable.final_error")?,
         holdable_success: num(&e["holdable"]["success_rate"], "holdable.success_rate")?,
+        tail_final_error: tail_mean(&evals, curves_spec.tail_steps),
         curve: curve_stats(&curves.reward, curves_spec),
         reward: curves.reward,
         error: curves.eval_error,
@@ -167,6 +179,10 @@ pub struct GroupSummary {
     pub success_mean: f64,
     pub holdable_final_error_mean: f64,
     pub holdable_final_error_std: f64,
+    /// Over the runs whose log has evaluations (`tail_runs` of them).
+    pub tail_final_error_mean: f64,
+    pub tail_final_error_std: f64,
+    pub tail_runs: usize,
     pub wall_s_mean: f64,
     pub wall_s_std: f64,
     /// Mean and std over the runs of each curve statistic (runs without the value left out).
@@ -213,6 +229,8 @@ fn summarize(group: &str, runs: &[&RunResult], curves: &CurveSpec) -> GroupSumma
     let (me, ms) = mean_std(&col(&|r| r.mean_error));
     let (he, hs) = mean_std(&col(&|r| r.holdable_final_error));
     let (we, ws) = mean_std(&col(&|r| r.wall_s));
+    let tails: Vec<f64> = col(&|r| r.tail_final_error).into_iter().filter(|x| x.is_finite()).collect();
+    let (te, ts) = mean_std(&tails);
     GroupSummary {
         group: group.to_string(),
         runs: runs.len(),
@@ -224,6 +242,9 @@ fn summarize(group: &str, runs: &[&RunResult], curves: &CurveSpec) -> GroupSumma
         success_mean: mean_std(&col(&|r| r.success)).0,
         holdable_final_error_mean: he,
         holdable_final_error_std: hs,
+        tail_final_error_mean: te,
+        tail_final_error_std: ts,
+        tail_runs: tails.len(),
         wall_s_mean: we,
         wall_s_std: ws,
         curve: summarize_curves(runs, curves),
@@ -318,12 +339,20 @@ pub fn report(roots: &[PathBuf], spec: Option<&ReportSpec>, out: &Path) -> Resul
 
 fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveSpec) -> String {
     let mm = |x: f64| x * 1e3;
-    let mut s = String::from(
-        "| group | runs | final error, mm (mean ± std over seeds) | holdable final error, mm | mean error over the episode, mm | success | wall time per run, s |\n|---|---|---|---|---|---|---|\n",
+    let tail_head = format!("final error over the last {}k steps, mm (mean of its evaluations)", curves.tail_steps / 1000);
+    let mut s = format!(
+        "| group | runs | final error, mm (mean ± std over seeds) | holdable final error, mm | mean error over the episode, mm | success | {tail_head} | wall time per run, s |\n|---|---|---|---|---|---|---|---|\n",
     );
     for g in groups {
+        let tail = if g.tail_runs == 0 {
+            "-".to_string()
+        } else if g.tail_runs < g.runs {
+            format!("{:.1} ± {:.1} ({} runs)", mm(g.tail_final_error_mean), mm(g.tail_final_error_std), g.tail_runs)
+        } else {
+            format!("{:.1} ± {:.1}", mm(g.tail_final_error_mean), mm(g.tail_final_error_std))
+        };
         s.push_str(&format!(
-            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.0}% | {:.0} ± {:.0} |\n",
+            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.0}% | {tail} | {:.0} ± {:.0} |\n",
             g.group,
             g.runs,
             mm(g.final_error_mean),
@@ -337,10 +366,13 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
             g.wall_s_std
         ));
     }
-    s.push_str("\n| run | group | seed | env steps | updates | wall s | final error, mm (median) | mean error, mm | success |\n|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str(&format!(
+        "\n| run | group | seed | env steps | updates | wall s | final error, mm (median) | mean error, mm | success | {tail_head} |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    ));
     for r in runs {
+        let tail = if r.tail_final_error.is_finite() { format!("{:.1}", mm(r.tail_final_error)) } else { "-".into() };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.0} | {:.1} ({:.1}) | {:.1} | {:.0}% |\n",
+            "| {} | {} | {} | {} | {} | {:.0} | {:.1} ({:.1}) | {:.1} | {:.0}% | {tail} |\n",
             r.dir.display(),
             r.group,
             r.seed.map(|x| x.to_string()).unwrap_or_else(|| "-".into()),

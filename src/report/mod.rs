@@ -8,7 +8,8 @@
 //! the seeds of each group, smoothed over `smooth` log rows; `error`: the evaluation error against
 //! time within the episode, mean over the evaluation set and spread over seeds) and its groups.
 //! Without a spec: one reward and one error figure of every group. Each figure is written as PNG
-//! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers, and
+//! and SVG; `summary.md` and `summary.json` hold every group's and every run's final numbers (the
+//! final evaluation, and the mean final error of the evaluations over the last `tail_steps`), and
 //! the training-reward curve statistics of `curve` (the spec's `[curves]`).
 pub mod curve;
 
@@ -179,7 +180,7 @@ pub struct GroupSummary {
     pub success_mean: f64,
     pub holdable_final_error_mean: f64,
     pub holdable_final_error_std: f64,
-    /// Over the runs whose log has evaluations (`tail_runs` of them).
+    /// Over the runs with a finite tail (`tail_runs` of them; a NaN final error has none).
     pub tail_final_error_mean: f64,
     pub tail_final_error_std: f64,
     pub tail_runs: usize,

@@ -94,7 +94,6 @@ fn report_groups_runs_draws_the_spec_and_skips_what_it_cannot_read() {
     // Evaluations at rows 1, 3, 5, 7, 9 (8k, 16k, ..., 40k steps); the last 20k steps hold rows 5,
     // 7 and 9, so each run's tail is its final error + 0.1 (1/6 + 1/8 + 1/10) / 3.
     let tail = 0.1 * (1.0 / 6.0 + 1.0 / 8.0 + 1.0 / 10.0) / 3.0;
-    assert_eq!(a["tail_runs"], 3);
     assert!((a["tail_final_error_mean"].as_f64().unwrap() - (0.20 + tail)).abs() < 1e-12);
     assert!((a["tail_final_error_std"].as_f64().unwrap() - want_std).abs() < 1e-12);
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();

@@ -131,7 +131,7 @@ pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
     let final_error = num(&e["all"]["final_error"], "all.final_error")?;
     // The final evaluation closes the series where the log's last row was written before it (a
     // peer's log; cspr's last row carries it already).
-    let mut evals = curves.evals.clone();
+    let mut evals = curves.evals;
     if evals.last().is_none_or(|p| p.0 < env_steps as f64) {
         evals.push((env_steps as f64, final_error));
     }
@@ -180,10 +180,8 @@ pub struct GroupSummary {
     pub success_mean: f64,
     pub holdable_final_error_mean: f64,
     pub holdable_final_error_std: f64,
-    /// Over the runs with a finite tail (`tail_runs` of them; a NaN final error has none).
     pub tail_final_error_mean: f64,
     pub tail_final_error_std: f64,
-    pub tail_runs: usize,
     pub wall_s_mean: f64,
     pub wall_s_std: f64,
     /// Mean and std over the runs of each curve statistic (runs without the value left out).
@@ -230,8 +228,7 @@ fn summarize(group: &str, runs: &[&RunResult], curves: &CurveSpec) -> GroupSumma
     let (me, ms) = mean_std(&col(&|r| r.mean_error));
     let (he, hs) = mean_std(&col(&|r| r.holdable_final_error));
     let (we, ws) = mean_std(&col(&|r| r.wall_s));
-    let tails: Vec<f64> = col(&|r| r.tail_final_error).into_iter().filter(|x| x.is_finite()).collect();
-    let (te, ts) = mean_std(&tails);
+    let (te, ts) = mean_std(&col(&|r| r.tail_final_error));
     GroupSummary {
         group: group.to_string(),
         runs: runs.len(),
@@ -245,7 +242,6 @@ fn summarize(group: &str, runs: &[&RunResult], curves: &CurveSpec) -> GroupSumma
         holdable_final_error_std: hs,
         tail_final_error_mean: te,
         tail_final_error_std: ts,
-        tail_runs: tails.len(),
         wall_s_mean: we,
         wall_s_std: ws,
         curve: summarize_curves(runs, curves),
@@ -345,15 +341,8 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
         "| group | runs | final error, mm (mean ± std over seeds) | holdable final error, mm | mean error over the episode, mm | success | {tail_head} | wall time per run, s |\n|---|---|---|---|---|---|---|---|\n",
     );
     for g in groups {
-        let tail = if g.tail_runs == 0 {
-            "-".to_string()
-        } else if g.tail_runs < g.runs {
-            format!("{:.1} ± {:.1} ({} runs)", mm(g.tail_final_error_mean), mm(g.tail_final_error_std), g.tail_runs)
-        } else {
-            format!("{:.1} ± {:.1}", mm(g.tail_final_error_mean), mm(g.tail_final_error_std))
-        };
         s.push_str(&format!(
-            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.0}% | {tail} | {:.0} ± {:.0} |\n",
+            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.0}% | {:.1} ± {:.1} | {:.0} ± {:.0} |\n",
             g.group,
             g.runs,
             mm(g.final_error_mean),
@@ -363,6 +352,8 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
             mm(g.mean_error_mean),
             mm(g.mean_error_std),
             100.0 * g.success_mean,
+            mm(g.tail_final_error_mean),
+            mm(g.tail_final_error_std),
             g.wall_s_mean,
             g.wall_s_std
         ));
@@ -371,9 +362,8 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
         "\n| run | group | seed | env steps | updates | wall s | final error, mm (median) | mean error, mm | success | {tail_head} |\n|---|---|---|---|---|---|---|---|---|---|\n"
     ));
     for r in runs {
-        let tail = if r.tail_final_error.is_finite() { format!("{:.1}", mm(r.tail_final_error)) } else { "-".into() };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.0} | {:.1} ({:.1}) | {:.1} | {:.0}% | {tail} |\n",
+            "| {} | {} | {} | {} | {} | {:.0} | {:.1} ({:.1}) | {:.1} | {:.0}% | {:.1} |\n",
             r.dir.display(),
             r.group,
             r.seed.map(|x| x.to_string()).unwrap_or_else(|| "-".into()),
@@ -383,7 +373,8 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
             mm(r.final_error),
             mm(r.final_error_median),
             mm(r.mean_error),
-            100.0 * r.success
+            100.0 * r.success,
+            mm(r.tail_final_error)
         ));
     }
     s.push_str(&curve_markdown(groups, runs, curves));

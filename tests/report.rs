@@ -160,3 +160,32 @@ fn a_malformed_metrics_row_is_an_error_and_a_cut_short_last_row_is_not() {
     let e = format!("{:#}", cspr::metrics::read_metrics(&path).unwrap_err());
     assert!(e.contains("metrics.csv") && e.contains("row 2"), "{e}");
 }
+
+/// Every shipped report spec parses, draws at least one figure, and names only groups a shipped
+/// config produces (a run's group is its config's name; an SB3 peer run's is "sb3-" + that name),
+/// so no figure of a shipped spec comes out empty for want of a misspelt group.
+#[test]
+fn shipped_report_specs_parse_and_name_only_groups_of_shipped_configs() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let configs: Vec<String> = std::fs::read_dir(&root)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            (p.extension()? == "toml").then(|| p.file_stem().unwrap().to_string_lossy().into_owned())
+        })
+        .collect();
+    let mut specs = 0;
+    for e in std::fs::read_dir(root.join("report")).unwrap() {
+        let p = e.unwrap().path();
+        let spec = cspr::report::ReportSpec::from_file(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+        assert!(!spec.figure.is_empty(), "{}: no figures", p.display());
+        for f in &spec.figure {
+            for g in &f.groups {
+                let config = g.strip_prefix("sb3-").unwrap_or(g);
+                assert!(configs.iter().any(|c| c == config), "{}: figure {} names group {g}, which no shipped config makes", p.display(), f.name);
+            }
+        }
+        specs += 1;
+    }
+    assert!(specs >= 3, "expected the shipped report specs, found {specs}");
+}

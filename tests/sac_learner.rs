@@ -547,3 +547,80 @@ fn a_zero_output_init_acts_zero_and_a_delayed_actor_waits_for_the_critics() {
     let l = Learner::new(O, A, &small_cfg(), &Device::Cpu, 5).unwrap();
     assert!(det(&l).iter().all(|&a| a != 0.0));
 }
+
+/// A tensor of the stable-baselines3 fixture: `{"shape": [...], "data": [...]}`.
+fn fixture_tensor(v: &serde_json::Value) -> Tensor {
+    let shape: Vec<usize> = v["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+    let data: Vec<f32> = v["data"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+    Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+}
+
+fn fixture_tensors(v: &serde_json::Value) -> HashMap<String, Tensor> {
+    v.as_object().unwrap().iter().map(|(k, t)| (k.clone(), fixture_tensor(t))).collect()
+}
+
+/// Fidelity to the reference implementation: stable-baselines3's `SAC.train`, run by
+/// scripts/sb3-update-parity.py on given batches and given policy noise from SB3's own initial
+/// networks (the peer's hyperparameters, small networks), and cspr's learner started from the
+/// same networks on the same inputs take the same five updates: the same losses and temperature
+/// at every update, and the same actor, critics, target critics and log-alpha after the last, on
+/// every kernel path. Against SB3 with its log-det's 1e-6 set to 0 (cspr's exact form) they agree
+/// to f32 rounding; against SB3 as it is the losses differ by that 1e-6 alone, which shifts
+/// log pi by about 1e-6 / (1 - tanh(u)^2) per action dimension (a few 1e-6 here).
+#[test]
+fn updates_match_stable_baselines3() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("tests/data/sb3_sac_updates.json")).unwrap()).unwrap();
+    let sets: Vec<String> = doc["sets"].as_array().unwrap().iter().map(|s| s.as_str().unwrap().to_string()).collect();
+    let config = cspr::config::Config::from_file(&root.join(doc["config"].as_str().unwrap()))
+        .unwrap()
+        .with_overrides(&sets, "the fixture's sets")
+        .unwrap();
+    let (obs_dim, act_dim) = (doc["obs_dim"].as_u64().unwrap() as usize, doc["act_dim"].as_u64().unwrap() as usize);
+    let initial = fixture_tensors(&doc["initial"]);
+    let inputs = doc["inputs"].as_array().unwrap();
+    let (lr, tau) = (config.sac.lr_actor.max(config.sac.lr_critic) as f32, config.sac.tau as f32);
+    // (run, relative tolerance of the losses, of the parameters in units of lr); measured worst:
+    // 2.6e-7 and 1.5e-4 against the exact run, 8.0e-6 and 6.0e-4 against SB3 as it is.
+    let runs = [("sb3_exact_log_det", 1e-6f32, 1e-3f32), ("sb3", 2e-5, 2e-3)];
+    let paths = [("fused", false, 1, 0), ("fused, 2 threads, blocks of 8 rows", false, 2, 8), ("generic", true, 1, 0)];
+    for (run, loss_tol, param_tol) in runs {
+        let want = fixture_tensors(&doc["runs"][run]["final"]);
+        let losses = doc["runs"][run]["losses"].as_array().unwrap();
+        for (path_name, generic, threads, chunk) in paths {
+            let cfg = SacConfig { generic_kernels: generic, cpu_chunk_rows: chunk, ..config.sac.clone() };
+            let mut l = Learner::from_tensors(obs_dim, act_dim, &cfg, &Device::Cpu, &initial, 0).unwrap();
+            l.set_threads(threads).unwrap();
+            for (k, (u, sb3)) in inputs.iter().zip(losses).enumerate() {
+                let batch = Batch {
+                    obs: fixture_tensor(&u["obs"]),
+                    action: fixture_tensor(&u["action"]),
+                    reward: fixture_tensor(&u["reward"]),
+                    next_obs: fixture_tensor(&u["next_obs"]),
+                    terminated: fixture_tensor(&u["terminated"]),
+                };
+                let s = l.update_with_noise(&batch, &fixture_tensor(&u["eps_pi"]), &fixture_tensor(&u["eps_next"])).unwrap();
+                let got = [("critic_loss", s.critic_loss), ("actor_loss", s.actor_loss), ("alpha", s.alpha), ("alpha_loss", s.alpha_loss)];
+                for (name, got) in got {
+                    let sb3 = sb3[name].as_f64().unwrap() as f32;
+                    let rel = (got - sb3).abs() / sb3.abs().max(1.0);
+                    assert!(rel <= loss_tol, "{run}, {path_name}, update {k}: {name} {got} against SB3's {sb3} ({rel:e})");
+                }
+            }
+            let state: HashMap<String, Tensor> = l.state_tensors().into_iter().collect();
+            let max_abs = |t: Tensor| t.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            for (name, sb3) in &want {
+                let got = state.get(name).unwrap_or_else(|| panic!("no {name} in the learner's state"));
+                assert_eq!(got.dims(), sb3.dims(), "{name}");
+                let diff = max_abs((got - sb3).unwrap());
+                let moved = max_abs((sb3 - &initial[name]).unwrap());
+                assert!(diff <= param_tol * lr, "{run}, {path_name}: {name} differs from SB3's by up to {diff:e} (moved by up to {moved:e})");
+                // Adam moves a parameter by about lr a step, the targets by tau of the critics' move:
+                // each tensor moved far more than the tolerance, so the comparison has teeth.
+                let scale = if name.starts_with("critic_target") { tau * lr } else { lr };
+                assert!(moved > scale, "{run}: SB3's {name} moved by only {moved:e}");
+            }
+        }
+    }
+}

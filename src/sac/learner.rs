@@ -132,6 +132,21 @@ impl Learner {
         Self::assemble(obs_dim, act_dim, cfg, device, &StateSource::Fresh { seed, aliases })
     }
 
+    /// A learner whose networks are `tensors`, named and laid out as in [`Learner::save`]
+    /// (`actor.fc{l}.weight` `[1, in, out]`, `critic.fc{l}.weight` `[2, in, out]`, biases
+    /// `[members, 1, out]`, `critic_target.*`, optionally `log_alpha` and Adam moments, else their
+    /// initial values); counters at 0, generators from `seed`. For networks made elsewhere.
+    pub fn from_tensors(
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &SacConfig,
+        device: &Device,
+        tensors: &HashMap<String, Tensor>,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        Self::assemble(obs_dim, act_dim, cfg, device, &StateSource::Given { tensors, seed })
+    }
+
     /// The learner whose state `source` gives: the one constructor of fresh and loaded learners.
     fn assemble(obs_dim: usize, act_dim: usize, cfg: &SacConfig, device: &Device, source: &StateSource) -> anyhow::Result<Self> {
         check_config(cfg)?;
@@ -303,19 +318,34 @@ impl Learner {
         Ok(a)
     }
 
-    /// One gradient update (critic, actor, temperature, Polyak) on `batch`. On error nothing
-    /// changed.
+    /// One gradient update (critic, actor, temperature, Polyak) on `batch`, its policy noise
+    /// from the learner's own stream. On error nothing changed.
     pub fn update(&mut self, batch: &Batch) -> anyhow::Result<UpdateStats> {
-        let _ftz = crate::sac::kernels::FlushDenormals::new();
-        batch.check(self.obs_dim, self.act_dim)?;
-        ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
-        let cfg = &self.cfg;
-        let b = batch.len();
-        let alpha = f64::from(self.alpha()?);
         let mut rng = self.rng_update.clone();
         // stable-baselines draws the policy sample at obs first, then at next_obs.
-        let eps_pi = self.noise(&mut rng, b)?;
-        let eps_next = self.noise(&mut rng, b)?;
+        let eps_pi = self.noise(&mut rng, batch.len())?;
+        let eps_next = self.noise(&mut rng, batch.len())?;
+        let stats = self.update_with_noise(batch, &eps_pi, &eps_next)?;
+        self.rng_update = rng;
+        Ok(stats)
+    }
+
+    /// [`Learner::update`] with the standard-normal noise given, `[B, act_dim]` each: `eps_pi`
+    /// samples the policy at `batch.obs` (actor and temperature losses), `eps_next` at
+    /// `batch.next_obs` (the critics' target). The learner's noise stream is not used, so an
+    /// update can be replayed beside another implementation's.
+    pub fn update_with_noise(&mut self, batch: &Batch, eps_pi: &Tensor, eps_next: &Tensor) -> anyhow::Result<UpdateStats> {
+        let _ftz = crate::sac::kernels::FlushDenormals::new();
+        batch.check(self.obs_dim, self.act_dim)?;
+        let b = batch.len();
+        for (name, eps) in [("eps_pi", eps_pi), ("eps_next", eps_next)] {
+            ensure!(eps.dims() == [b, self.act_dim], "{name} has shape {:?}, expected [{b}, {}]", eps.dims(), self.act_dim);
+            ensure!(eps.dtype() == DType::F32, "{name} is {:?}, expected f32", eps.dtype());
+        }
+        ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
+        ensure_finite(&[eps_pi.clone(), eps_next.clone()], "the policy noise", self.kernels)?;
+        let cfg = &self.cfg;
+        let alpha = f64::from(self.alpha()?);
 
         // On the CPU the rows are split over the learner's threads, each part in blocks of rows
         // that stay in cache.
@@ -329,7 +359,7 @@ impl Learner {
         };
 
         // Critics: the target and the loss of each part's rows in one pass.
-        let c = losses::critic_step_split(&self.actor, &self.critic_target, &self.critic, batch, &eps_next, alpha, cfg.bootstrap_discount(), &split)?;
+        let c = losses::critic_step_split(&self.actor, &self.critic_target, &self.critic, batch, eps_next, alpha, cfg.bootstrap_discount(), &split)?;
         ensure!(c.loss.is_finite(), "critic loss is {} (update {})", c.loss, self.updates);
         let c_grads = c.grads.flat();
         ensure_finite(&c_grads, "the critic gradients", self.kernels)?;
@@ -341,7 +371,7 @@ impl Learner {
         if self.updates < cfg.actor_delay_updates {
             self.opt_critic.commit(critic_step);
             self.critic = critic;
-            return self.finish_update(rng, UpdateStats {
+            return self.finish_update(UpdateStats {
                 critic_loss: c.loss,
                 actor_loss: f32::NAN,
                 alpha: alpha as f32,
@@ -352,7 +382,7 @@ impl Learner {
         }
 
         // Actor, against the updated critics.
-        let a = losses::actor_loss_split(&self.actor, &critic, &batch.obs, &eps_pi, alpha, &split)?;
+        let a = losses::actor_loss_split(&self.actor, &critic, &batch.obs, eps_pi, alpha, &split)?;
         ensure!(a.loss.is_finite(), "actor loss is {} (update {})", a.loss, self.updates);
         let a_grads = a.grads.flat();
         ensure_finite(&a_grads, "the actor gradients", self.kernels)?;
@@ -381,7 +411,7 @@ impl Learner {
             let mut p = self.opt_alpha.commit(s);
             self.log_alpha = p.remove(0);
         }
-        self.finish_update(rng, UpdateStats {
+        self.finish_update(UpdateStats {
             critic_loss: c.loss,
             actor_loss: a.loss,
             alpha: alpha as f32,
@@ -391,9 +421,8 @@ impl Learner {
         })
     }
 
-    /// The end of every update: the noise stream advanced, the targets' Polyak step, the count.
-    fn finish_update(&mut self, rng: ChaCha8Rng, stats: UpdateStats) -> anyhow::Result<UpdateStats> {
-        self.rng_update = rng;
+    /// The end of every update: the targets' Polyak step, the count.
+    fn finish_update(&mut self, stats: UpdateStats) -> anyhow::Result<UpdateStats> {
         if self.updates.is_multiple_of(self.cfg.target_update_interval as u64) {
             self.critic_target.mlp.polyak_from_on(&self.critic.mlp, self.cfg.tau, self.pool.as_deref())?;
         }

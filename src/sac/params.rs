@@ -1,5 +1,6 @@
 //! Where a learner's state comes from: one [`StateSource`] for a fresh learner (seeded
-//! initialisation) and a loaded one (a checkpoint file), so both are assembled by the same code.
+//! initialisation), a loaded one (a checkpoint file) and one given as named tensors (networks
+//! made elsewhere, e.g. by stable-baselines3), so all are assembled by the same code.
 //!
 //! Tensors are named and fetched through candle-nn's `VarBuilder` (`vb.pp("actor").pp("fc0")`,
 //! `get_with_hints(shape, "weight", init)`, the ecosystem's naming, which is also the checkpoint's).
@@ -27,6 +28,10 @@ pub enum StateSource<'a> {
     Fresh { seed: u64, aliases: Vec<(String, String)> },
     /// Read everything from a file written by `Learner::save`.
     File(&'a TensorFile),
+    /// Named tensors in the checkpoint's names and layouts: every network parameter must be
+    /// there; what is initialised to a constant (log-alpha, optimizer moments) may be left out
+    /// and takes that constant. Counters start at 0, generators as [`StateSource::Fresh`]'s.
+    Given { tensors: &'a HashMap<String, Tensor>, seed: u64 },
 }
 
 impl StateSource<'_> {
@@ -39,6 +44,7 @@ impl StateSource<'_> {
                 aliases: aliases.clone(),
             }),
             StateSource::File(f) => Box::new(FileBackend { file: f }),
+            StateSource::Given { tensors, .. } => Box::new(GivenBackend { tensors }),
         };
         VarBuilder::from_backend(backend, DType::F32, device.clone())
     }
@@ -46,7 +52,7 @@ impl StateSource<'_> {
     /// A counter (`[1]` u64 in the file); 0 when fresh.
     pub fn counter(&self, name: &str) -> anyhow::Result<u64> {
         match self {
-            StateSource::Fresh { .. } => Ok(0),
+            StateSource::Fresh { .. } | StateSource::Given { .. } => Ok(0),
             StateSource::File(f) => Ok(f.u64s(name, 1)?[0]),
         }
     }
@@ -54,7 +60,7 @@ impl StateSource<'_> {
     /// A generator: stream `fresh_stream` of the seed when fresh, else its state in the file.
     pub fn rng(&self, name: &str, fresh_stream: u64) -> anyhow::Result<ChaCha8Rng> {
         match self {
-            StateSource::Fresh { seed, .. } => Ok(stream(*seed, fresh_stream)),
+            StateSource::Fresh { seed, .. } | StateSource::Given { seed, .. } => Ok(stream(*seed, fresh_stream)),
             StateSource::File(f) => get_rng(f, name),
         }
     }
@@ -137,5 +143,32 @@ impl SimpleBackend for FileBackend<'_> {
 
     fn contains_tensor(&self, name: &str) -> bool {
         self.file.contains(name)
+    }
+}
+
+/// Values from a map of named tensors, shape-checked; constants where a name is absent and its
+/// initialisation is one.
+struct GivenBackend<'a> {
+    tensors: &'a HashMap<String, Tensor>,
+}
+
+impl SimpleBackend for GivenBackend<'_> {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        match (self.tensors.get(name), h) {
+            // A copy: the learner updates its tensors in place (Polyak), the caller's must not change.
+            (Some(t), _) if t.shape() == &s => t.to_device(dev)?.to_dtype(dtype)?.copy(),
+            (Some(t), _) => Err(err(format!("{name}: given with shape {:?}, expected {s:?}", t.dims()))),
+            (None, Init::Const(v)) => Tensor::full(v as f32, s, dev)?.to_dtype(dtype),
+            (None, _) => Err(err(format!("{name}: not among the given tensors"))),
+        }
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.tensors.get(name).ok_or_else(|| err(format!("{name}: not among the given tensors")))?;
+        t.to_device(dev)?.to_dtype(dtype)?.copy()
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
     }
 }

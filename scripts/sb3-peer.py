@@ -71,9 +71,14 @@ What differs (cannot be expressed in SB3, or not worth it)
   * SB3's order inside an update: temperature step first, then critics, then actor; cspr (after
     stable-baselines v2): critics, actor, temperature. Both use the temperature from before the update in
     the critic target and the actor loss, and the actor loss against the critics just updated, so the
-    difference is the order of the steps only, not what they compute.
+    difference is the order of the steps only, not what they compute. Checked: scripts/sb3-update-parity.py
+    runs SB3's own SAC.train on given batches and noise and tests/sac_learner.rs
+    (updates_match_stable_baselines3) replays them through cspr's learner from SB3's networks: the
+    same losses and networks after five updates, to f32 rounding once SB3's 1e-6 below is set to 0.
   * SB3's tanh log-det is log(1 - tanh(u)^2 + 1e-6); cspr uses the exact 2 (log 2 - u - softplus(-2u)).
-    The 1e-6 matters only where |tanh u| > 0.9995.
+    The 1e-6 shifts log pi by about 1e-6 / (1 - tanh(u)^2) per dimension (a few 1e-6 where |u| ~ 1)
+    and changes its gradient by more than 10% only where |u| > 6.5; scripts/squash-stats.py measures how
+    often trained policies go there.
   * Random streams (network init, exploration noise, replay sampling, warm-up actions) are SB3's/PyTorch's;
     only the episode starts/targets are cspr's. Runs are comparable in distribution, not bit for bit.
   * When learning_starts >= batch_size, SB3 makes its first update one env step later than cspr

@@ -252,6 +252,31 @@ fn a_nan_in_the_batch_is_an_error_and_changes_nothing() {
 }
 
 #[test]
+fn malformed_given_noise_is_an_error_and_changes_nothing() {
+    let cfg = small_cfg();
+    let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let twin = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();
+    let b = random_batch(&mut ChaCha8Rng::seed_from_u64(8), 16);
+    let ok = Tensor::zeros((16, A), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let mut nan = vec![0f32; 16 * A];
+    nan[7] = f32::NAN;
+    let bad = [
+        (Tensor::zeros((15, A), candle_core::DType::F32, &Device::Cpu).unwrap(), "shape"),
+        (Tensor::zeros((16, A + 1), candle_core::DType::F32, &Device::Cpu).unwrap(), "shape"),
+        (Tensor::zeros((16, A), candle_core::DType::F64, &Device::Cpu).unwrap(), "f32"),
+        (Tensor::from_vec(nan, (16, A), &Device::Cpu).unwrap(), "non-finite"),
+    ];
+    for (eps, what) in &bad {
+        for (pi, next) in [(eps, &ok), (&ok, eps)] {
+            let e = l.update_with_noise(&b, pi, next).unwrap_err();
+            assert!(format!("{e:#}").contains(what), "{e:#}");
+            assert_same_state(&l, &twin);
+        }
+    }
+    l.update_with_noise(&b, &ok, &ok).unwrap();
+}
+
+#[test]
 fn a_non_finite_loss_is_an_error_and_changes_nothing() {
     let cfg = small_cfg();
     let mut l = Learner::new(O, A, &cfg, &Device::Cpu, 1).unwrap();

@@ -325,7 +325,7 @@ impl Learner {
         // stable-baselines draws the policy sample at obs first, then at next_obs.
         let eps_pi = self.noise(&mut rng, batch.len())?;
         let eps_next = self.noise(&mut rng, batch.len())?;
-        let stats = self.update_with_noise(batch, &eps_pi, &eps_next)?;
+        let stats = self.update_on(batch, &eps_pi, &eps_next)?;
         self.rng_update = rng;
         Ok(stats)
     }
@@ -335,15 +335,21 @@ impl Learner {
     /// `batch.next_obs` (the critics' target). The learner's noise stream is not used, so an
     /// update can be replayed beside another implementation's.
     pub fn update_with_noise(&mut self, batch: &Batch, eps_pi: &Tensor, eps_next: &Tensor) -> anyhow::Result<UpdateStats> {
-        let _ftz = crate::sac::kernels::FlushDenormals::new();
-        batch.check(self.obs_dim, self.act_dim)?;
+        // Checked here, not in `update_on`: the learner's own draws are well-formed by construction.
         let b = batch.len();
         for (name, eps) in [("eps_pi", eps_pi), ("eps_next", eps_next)] {
             ensure!(eps.dims() == [b, self.act_dim], "{name} has shape {:?}, expected [{b}, {}]", eps.dims(), self.act_dim);
             ensure!(eps.dtype() == DType::F32, "{name} is {:?}, expected f32", eps.dtype());
         }
-        ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
         ensure_finite(&[eps_pi.clone(), eps_next.clone()], "the policy noise", self.kernels)?;
+        self.update_on(batch, eps_pi, eps_next)
+    }
+
+    /// The update itself, on well-formed noise. On error nothing changed.
+    fn update_on(&mut self, batch: &Batch, eps_pi: &Tensor, eps_next: &Tensor) -> anyhow::Result<UpdateStats> {
+        let _ftz = crate::sac::kernels::FlushDenormals::new();
+        batch.check(self.obs_dim, self.act_dim)?;
+        ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
         let cfg = &self.cfg;
         let alpha = f64::from(self.alpha()?);
 

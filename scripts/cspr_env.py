@@ -6,8 +6,10 @@ they all run the equations of src/env/dynamics.rs with the parameters of a cspr 
 states after each step to the last bit.
 """
 import copy
+import importlib.util
 import json
 import math
+import os
 import sys
 
 import numpy as np
@@ -346,3 +348,12 @@ def advance(s, t0, t1, P):
         r = np.where(terminated, r - P.terminate_penalty, r)
         truncated = ~terminated & (s.step >= P.episode_steps)
         return r, error, terminated, truncated
+
+
+def load_sb3_peer():
+    """scripts/sb3-peer.py as a module (its name has a hyphen): its SAC builder, evaluator and
+    policy loaders, for the tools that compare against it."""
+    spec = importlib.util.spec_from_file_location("sb3_peer", os.path.join(os.path.dirname(os.path.abspath(__file__)), "sb3-peer.py"))
+    peer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(peer)
+    return peer

@@ -716,8 +716,8 @@ def read_safetensors(path):
     return out, header.get("__metadata__", {})
 
 
-def cspr_policy_act_fn(path):
-    """A cspr policy.safetensors (src/sac/export.rs) as a float32 numpy MLP: tanh(mean)."""
+def cspr_policy_mean_fn(path):
+    """A cspr policy.safetensors (src/sac/export.rs) as a float32 numpy MLP: the pre-tanh mean."""
     w, meta = read_safetensors(path)
     for k, a in w.items():
         assert a.dtype == np.float32, (k, a.dtype)
@@ -734,9 +734,15 @@ def cspr_policy_act_fn(path):
         h = obs.astype(np.float32)
         for W, b in layers:
             h = f(h @ W.T + b).astype(np.float32)
-        return np.tanh(h @ wm.T + bm).astype(np.float32)
+        return (h @ wm.T + bm).astype(np.float32)
 
     return fn
+
+
+def cspr_policy_act_fn(path):
+    """A cspr policy.safetensors as its deterministic action: tanh(mean)."""
+    mean = cspr_policy_mean_fn(path)
+    return lambda obs: np.tanh(mean(obs)).astype(np.float32)
 
 
 def parity_check(args, cfg):

@@ -21,7 +21,6 @@ stays small; everything else is the config's: learning rates, Adam, gamma, tau, 
 its target, log-std bounds. Batches are uniform in [-1, 1] with one row in five terminated.
 """
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -30,16 +29,9 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from cspr_env import load_config  # noqa: E402
+from cspr_env import load_config, load_sb3_peer  # noqa: E402
 
 SMALL = ["sac.actor_hidden=[16, 16]", "sac.critic_hidden=[16, 12]"]
-
-
-def load_peer():
-    spec = importlib.util.spec_from_file_location("sb3_peer", os.path.join(HERE, "sb3-peer.py"))
-    peer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(peer)
-    return peer
 
 
 def linears(seq):
@@ -93,7 +85,7 @@ def main():
     from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
     th.set_num_threads(1)
-    peer = load_peer()
+    peer = load_sb3_peer()
     sets = SMALL + args.set
     cfg = load_config(args.config, sets)
 

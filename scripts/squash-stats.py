@@ -11,7 +11,6 @@ Usage:
     python3 scripts/squash-stats.py --config configs/paper-r3.toml RUN/policy.safetensors runs/sb3/NAME/model.zip ...
 """
 import argparse
-import importlib.util
 import os
 import sys
 
@@ -19,30 +18,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from cspr_env import eval_pairs, load_config  # noqa: E402
-
-
-def load_peer():
-    spec = importlib.util.spec_from_file_location("sb3_peer", os.path.join(HERE, "sb3-peer.py"))
-    peer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(peer)
-    return peer
-
-
-def cspr_mean_fn(peer, path):
-    w, meta = peer.read_safetensors(path)
-    f = (lambda x: np.maximum(x, 0)) if meta.get("cspr.actor.activation", "relu") == "relu" else np.tanh
-    layers = []
-    while f"actor.fc{len(layers)}.weight" in w:
-        layers.append((w[f"actor.fc{len(layers)}.weight"], w[f"actor.fc{len(layers)}.bias"]))
-
-    def mean(obs):
-        h = obs.astype(np.float32)
-        for W, b in layers:
-            h = f(h @ W.T + b).astype(np.float32)
-        return (h @ w["actor.mean.weight"].T + w["actor.mean.bias"]).astype(np.float32)
-
-    return mean
+from cspr_env import eval_pairs, load_config, load_sb3_peer  # noqa: E402
 
 
 def sb3_mean_fn(path):
@@ -65,13 +41,13 @@ def main():
     ap.add_argument("--config", required=True)
     ap.add_argument("policies", nargs="+", help="cspr policy.safetensors or SB3 model.zip files")
     args = ap.parse_args()
-    peer = load_peer()
+    peer = load_sb3_peer()
     cfg = load_config(args.config)
     starts, targets = eval_pairs(cfg)
     print("| policy | steps | median abs(u) | p99 | max | abs(u) > 4 | > 6.5 | > 9 | final error (mm) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for path in args.policies:
-        mean = sb3_mean_fn(path) if path.endswith(".zip") else cspr_mean_fn(peer, path)
+        mean = sb3_mean_fn(path) if path.endswith(".zip") else peer.cspr_policy_mean_fn(path)
         seen = []
 
         def act(obs):
@@ -80,9 +56,10 @@ def main():
             return np.tanh(u).astype(np.float32)
 
         rep, _, _ = peer.evaluate(cfg, act, starts, targets)
-        au = np.abs(np.concatenate(seen)).ravel()
+        u = np.concatenate(seen)
+        au = np.abs(u).ravel()
         final = 1000 * rep["all"]["final_error"]
-        print(f"| {path} | {au.size // 2} | {np.median(au):.2f} | {np.percentile(au, 99):.2f} | {au.max():.1f} | "
+        print(f"| {path} | {u.shape[0]} | {np.median(au):.2f} | {np.percentile(au, 99):.2f} | {au.max():.1f} | "
               f"{np.mean(au > 4):.2%} | {np.mean(au > 6.5):.3%} | {np.mean(au > 9):.3%} | {final:.1f} |")
 
 

@@ -11,26 +11,37 @@ fn shipped() -> Vec<std::path::PathBuf> {
     v
 }
 
+/// Every key of `v` as a dotted path (`task.start_box.x`); arrays are leaves.
+fn dotted_keys(v: &toml::Value, prefix: &str, out: &mut std::collections::BTreeSet<String>) {
+    match v.as_table() {
+        Some(t) => {
+            for (k, child) in t {
+                let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                dotted_keys(child, &path, out);
+            }
+        }
+        None => {
+            out.insert(prefix.to_string());
+        }
+    }
+}
+
 #[test]
 fn every_shipped_config_parses_and_is_complete() {
     let files = shipped();
     assert!(files.len() >= 7, "expected the paper and fast configs, found {files:?}");
+    let mut all = std::collections::BTreeSet::new();
+    dotted_keys(&toml::Value::try_from(Config::default()).unwrap(), "", &mut all);
+    // Sections and a nested table's fields alike: the set is more than the sections' names.
+    assert!(all.contains("apg.horizon") && all.contains("control.zeta") && all.contains("task.start_box.x"), "{all:?}");
     for f in files {
         let cfg = Config::from_file(&f).unwrap_or_else(|e| panic!("{e}"));
         // Complete: every field is written in the file, so the file alone says what runs.
         let text = std::fs::read_to_string(&f).unwrap();
-        let table: toml::Table = toml::from_str(&text).unwrap();
-        let defaults = toml::Value::try_from(Config::default()).unwrap();
-        let mut sections = vec!["robot", "task", "sac", "train", "eval"];
-        if cfg.train.algorithm == cspr::config::Algorithm::Apg {
-            sections.push("apg");
-        }
-        for section in sections {
-            let have = table.get(section).and_then(|v| v.as_table()).unwrap_or_else(|| panic!("{}: no [{section}]", f.display()));
-            for key in defaults[section].as_table().unwrap().keys() {
-                assert!(have.contains_key(key), "{}: [{section}] does not set `{key}`", f.display());
-            }
-        }
+        let mut have = std::collections::BTreeSet::new();
+        dotted_keys(&toml::Value::Table(toml::from_str(&text).unwrap()), "", &mut have);
+        let missing: Vec<_> = all.difference(&have).collect();
+        assert!(missing.is_empty(), "{} does not set {missing:?}", f.display());
         assert!(cfg.validate().is_ok());
     }
 }
@@ -138,4 +149,30 @@ fn free_configs_differ_from_the_paper_ones_only_in_the_workspace() {
         free.task.terminate_penalty = walls.task.terminate_penalty;
         assert_eq!(free, walls, "paper-free-{r} and paper-{r} differ beyond the workspace");
     }
+}
+
+#[test]
+fn each_message_names_its_own_field() {
+    // One field each, where one message once stood for several ("task.k1" for k1, k2, k3, ...).
+    for (toml, field) in [
+        ("[task]\nk3 = nan\n", "task.k3"),
+        ("[task]\nk_rate = inf\n", "task.k_rate"),
+        ("[task]\nk2 = -inf\n", "task.k2"),
+        ("[robot]\ngravity = [nan, 0.0]\n", "robot.gravity"),
+        ("[eval]\nselect_episodes = 0\n", "eval.select_episodes"),
+        ("[eval]\nepisodes = 0\n", "eval.episodes"),
+        ("[train]\nstop_success = 2.0\n", "train.stop_success"),
+        ("[train]\nstop_final_error = -1.0\n", "train.stop_final_error"),
+        ("[sac]\ntau = 2.0\n", "sac.tau"),
+        ("[sac]\ngamma = 1.0\n", "sac.gamma"),
+        ("[control]\nzeta = nan\n", "control.zeta"),
+        ("[apg]\ngrad_discount = 0.0\n", "apg.grad_discount"),
+    ] {
+        let err = Config::from_toml(toml, "f.toml").unwrap_err().to_string();
+        assert!(err.contains(&format!("`{field}`")), "{toml:?}: {err}");
+        // Only that field: no other key of its section is named.
+        assert_eq!(err.matches('`').count(), 2, "{toml:?} names more than one field: {err}");
+    }
+    let err = Config::default().with_overrides(&["task.k3=nan".to_string()], "test").unwrap_err().to_string();
+    assert!(err.contains("`task.k3`"), "{err}");
 }

@@ -5,8 +5,21 @@
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-mod parts;
-pub use parts::*;
+// One file per section: its fields, their defaults and its `validate`, side by side.
+mod apg;
+mod control;
+mod eval;
+mod robot;
+mod sac;
+mod task;
+mod train;
+pub use apg::*;
+pub use control::*;
+pub use eval::*;
+pub use robot::*;
+pub use sac::*;
+pub use task::*;
+pub use train::*;
 
 
 /// A configuration error: which field, which file, what is wrong. The CLI exits with code 2.
@@ -94,143 +107,23 @@ impl Config {
         toml::to_string_pretty(self).unwrap_or_default()
     }
 
-    /// Range checks the type system cannot express. The message names the field.
+    /// Range checks the type system cannot express, section by section (each section's
+    /// `validate`, beside its fields). The message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        let r = &self.robot;
-        let t = &self.task;
-        let positive = [
-            ("robot.mass", r.mass),
-            ("robot.t_max", r.t_max),
-            ("task.dt", t.dt),
-            ("task.k4", t.k4),
-            ("sac.gamma", self.sac.gamma),
-            ("sac.tau", self.sac.tau),
-            ("sac.lr_actor", self.sac.lr_actor),
-            ("sac.lr_critic", self.sac.lr_critic),
-            ("sac.lr_alpha", self.sac.lr_alpha),
-            ("sac.alpha_init", self.sac.alpha_init),
-            ("control.omega_n", self.control.omega_n),
-            ("control.reference_time", self.control.reference_time),
-            ("eval.success_threshold", self.eval.success_threshold),
-        ];
-        require(&positive, Bound::Positive)?;
-        let finite = [
-            ("robot.anchor1", r.anchor1.to_vec()),
-            ("robot.anchor2", r.anchor2.to_vec()),
-            ("robot.gravity", r.gravity.to_vec()),
-            ("task.k1", vec![t.k1, t.k2, t.k3, t.k_distance, t.k_rate]),
-            ("task.terminate_penalty", vec![t.terminate_penalty]),
-            ("task.residual_scale", vec![t.residual_scale]),
-            ("task.obs_error_scale", vec![t.obs_error_scale]),
-            ("control.zeta", vec![self.control.zeta]),
-        ];
-        for (name, v) in finite {
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(format!("`{name}` must be finite"));
-            }
-        }
-        let non_negative = [
-            ("sac.actor_out_init_scale", self.sac.actor_out_init_scale),
-            ("task.residual_fade", t.residual_fade),
-            ("task.residual_fade_speed", t.residual_fade_speed),
-        ];
-        require(&non_negative, Bound::NonNegative)?;
-        if !(t.obs_error_scale > 0.0) {
-            return Err("`task.obs_error_scale` must be positive".into());
-        }
-        if r.anchor1 == r.anchor2 {
-            return Err("`robot.anchor1` and `robot.anchor2` must differ".into());
-        }
-        for (name, b) in [("task.start_box", t.start_box), ("task.target_box", t.target_box), ("task.walls", t.walls), ("task.free_box", t.free_box)] {
-            if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1]) || b.x.iter().chain(b.y.iter()).any(|v| !v.is_finite()) {
-                return Err(format!("`{name}`: each axis must be [lo, hi] with lo <= hi"));
-            }
-        }
-        if t.episode_steps == 0 {
-            return Err("`task.episode_steps` must be at least 1".into());
-        }
-        if !(self.sac.gamma < 1.0) || !(self.sac.tau <= 1.0) {
-            return Err("`sac.gamma` must be < 1 and `sac.tau` <= 1".into());
-        }
-        if self.sac.log_std_min >= self.sac.log_std_max {
-            return Err("`sac.log_std_min` must be below `sac.log_std_max`".into());
-        }
-        if self.sac.actor_hidden.is_empty() || self.sac.actor_hidden.contains(&0) {
-            return Err("`sac.actor_hidden` needs at least one layer, each of width >= 1".into());
-        }
-        if self.sac.critic_hidden.is_empty() || self.sac.critic_hidden.contains(&0) {
-            return Err("`sac.critic_hidden` needs at least one layer, each of width >= 1".into());
-        }
-        if !(1..=1000).contains(&self.sac.n_step) {
-            return Err(format!("`sac.n_step` must be in 1..=1000, got {}", self.sac.n_step));
-        }
-        if self.sac.target_update_interval == 0 {
-            return Err("`sac.target_update_interval` must be at least 1".into());
-        }
-        let tr = &self.train;
-        if tr.num_envs == 0 {
-            return Err("`train.num_envs` must be at least 1".into());
-        }
-        if tr.batch_size == 0 {
-            return Err("`train.batch_size` must be at least 1".into());
-        }
-        if tr.buffer_size < tr.num_envs {
-            return Err(format!(
-                "`train.buffer_size` ({}) must hold at least one step of all `train.num_envs` ({})",
-                tr.buffer_size, tr.num_envs
-            ));
-        }
-        if tr.buffer_size < tr.batch_size {
-            return Err(format!(
-                "`train.buffer_size` ({}) is smaller than `train.batch_size` ({}): a batch would repeat transitions",
-                tr.buffer_size, tr.batch_size
-            ));
-        }
-        if (tr.buffer_size as u64) < tr.learning_starts {
-            return Err(format!(
-                "`train.buffer_size` ({}) is smaller than `train.learning_starts` ({}): the random warm-up would overwrite itself",
-                tr.buffer_size, tr.learning_starts
-            ));
-        }
-        if tr.log_interval == 0 {
-            return Err("`train.log_interval` must be at least 1".into());
-        }
-        if !(tr.lr_final_fraction >= 0.0 && tr.lr_final_fraction <= 1.0) {
-            return Err("`train.lr_final_fraction` must be in [0, 1]".into());
-        }
-        if !(tr.max_wall_s >= 0.0) {
-            return Err("`train.max_wall_s` must be >= 0".into());
-        }
-        if !(tr.stop_final_error.is_finite() && tr.stop_final_error >= 0.0 && (0.0..=1.0).contains(&tr.stop_success)) {
-            return Err("`train.stop_final_error` must be >= 0 and `train.stop_success` in [0, 1]".into());
-        }
-        let a = &self.apg;
-        if a.horizon == 0 {
-            return Err("`apg.horizon` must be at least 1".into());
-        }
-        require(&[("apg.lr", a.lr)], Bound::Positive)?;
-        require(&[("apg.grad_clip", a.grad_clip)], Bound::NonNegative)?;
-        if !(a.grad_discount > 0.0 && a.grad_discount <= 1.0) {
-            return Err(format!("`apg.grad_discount` must be in (0, 1], got {}", a.grad_discount));
-        }
-        require(&[("apg.tail_weight", a.tail_weight)], Bound::NonNegative)?;
-        let e = &self.eval;
-        if e.episodes == 0 || e.select_episodes == 0 {
-            return Err("`eval.episodes` and `eval.select_episodes` must be at least 1".into());
-        }
-        if !(e.final_fraction > 0.0 && e.final_fraction <= 1.0) {
-            return Err("`eval.final_fraction` must be in (0, 1]".into());
-        }
-        if !(e.hold_margin >= 0.0 && e.hold_margin < 1.0) {
-            return Err("`eval.hold_margin` must be in [0, 1)".into());
-        }
-        Ok(())
+        self.robot.validate()?;
+        self.task.validate()?;
+        self.sac.validate()?;
+        self.train.validate()?;
+        self.eval.validate()?;
+        self.control.validate()?;
+        self.apg.validate()
     }
 }
 
-/// What [`require`] asks of a number, besides being finite.
+/// What [`require`] asks of a number.
 #[derive(Clone, Copy)]
 enum Bound {
+    Finite,
     Positive,
     NonNegative,
 }
@@ -239,10 +132,35 @@ enum Bound {
 fn require(fields: &[(&str, f64)], bound: Bound) -> Result<(), String> {
     for &(name, v) in fields {
         match bound {
+            Bound::Finite if !v.is_finite() => return Err(format!("`{name}` must be finite, got {v}")),
             Bound::Positive if !(v.is_finite() && v > 0.0) => return Err(format!("`{name}` must be a positive finite number, got {v}")),
             Bound::NonNegative if !(v.is_finite() && v >= 0.0) => return Err(format!("`{name}` must be a finite number >= 0, got {v}")),
             _ => {}
         }
+    }
+    Ok(())
+}
+
+/// `Err` naming `name` unless every component of the vector is finite.
+fn require_finite(name: &str, v: &[f64]) -> Result<(), String> {
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("`{name}` must be finite, got {v:?}"));
+    }
+    Ok(())
+}
+
+/// `Err` naming `name` unless each axis of the box is a finite `[lo, hi]` with `lo <= hi`.
+fn check_box(name: &str, b: &Box2) -> Result<(), String> {
+    if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1]) || b.x.iter().chain(b.y.iter()).any(|v| !v.is_finite()) {
+        return Err(format!("`{name}`: each axis must be [lo, hi] with lo <= hi"));
+    }
+    Ok(())
+}
+
+/// `Err` naming `name` unless the hidden layers are at least one, each of width >= 1.
+fn check_layers(name: &str, hidden: &[usize]) -> Result<(), String> {
+    if hidden.is_empty() || hidden.contains(&0) {
+        return Err(format!("`{name}` needs at least one layer, each of width >= 1"));
     }
     Ok(())
 }

@@ -69,9 +69,10 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     m.insert("workspace".into(), word(&t.workspace));
     m.insert("workspace_box".into(), format!("[{}, {}]", arr(walls.x), arr(walls.y)));
     m.insert("episode_steps".into(), t.episode_steps.to_string());
-    m.insert("activation".into(), word(&cfg.sac.activation));
-    m.insert("actor_hidden".into(), format!("{:?}", cfg.sac.actor_hidden));
-    m.insert("log_std_bounds".into(), format!("[{:?}, {:?}]", cfg.sac.log_std_min, cfg.sac.log_std_max));
+    let actor = cfg.actor_shape();
+    m.insert("activation".into(), word(&actor.activation));
+    m.insert("actor_hidden".into(), format!("{:?}", actor.hidden));
+    m.insert("log_std_bounds".into(), format!("[{:?}, {:?}]", actor.log_std_min, actor.log_std_max));
     m.insert("config".into(), cfg.to_toml());
     m
 }

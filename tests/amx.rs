@@ -1,7 +1,7 @@
 //! Correctness tests for the AMX bf16 matmul. Every test prints a message and
 //! returns early (passes) when AMX is unavailable.
 
-use cspr::sac::kernels::amx::*;
+use cspr::nn::kernels::amx::*;
 
 macro_rules! require_amx {
     () => {

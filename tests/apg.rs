@@ -76,9 +76,9 @@ fn smooth_task() -> Config {
     cfg.task.reward = cspr::config::Reward::R1;
     cfg.control.omega_n = 12.0;
     cfg.control.zeta = 0.8;
-    cfg.sac.actor_hidden = vec![16, 16];
-    cfg.sac.activation = Activation::Tanh;
-    cfg.sac.actor_out_init_scale = 1.0;
+    cfg.apg.actor_hidden = vec![16, 16];
+    cfg.apg.activation = Activation::Tanh;
+    cfg.apg.actor_out_init_scale = 1.0;
     cfg
 }
 
@@ -101,7 +101,7 @@ fn with_params(actor: &Actor, params: Vec<Tensor>) -> Actor {
 fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     let cfg = smooth_task();
     let prm = Params::from_config(&cfg);
-    let learner = ApgLearner::new(&cfg.sac, &ApgConfig::default(), &Device::Cpu, 7).unwrap();
+    let learner = ApgLearner::new(&cfg.apg, &Device::Cpu, 7).unwrap();
     let actor = learner.actor();
     let s0 = starts(&prm);
     // A terminal weight, so that its term is checked too.
@@ -150,7 +150,7 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
 fn advance_follows_the_policys_rollout() {
     let cfg = smooth_task();
     let prm = Params::from_config(&cfg);
-    let learner = ApgLearner::new(&cfg.sac, &ApgConfig::default(), &Device::Cpu, 11).unwrap();
+    let learner = ApgLearner::new(&cfg.apg, &Device::Cpu, 11).unwrap();
     let (start, target) = ([0.5, 0.0], [0.62, 0.05]);
     let steps = 80;
     let mut states = vec![cspr::env::rng::start_state(V2::from(start), V2::from(target), 0, &prm)];
@@ -170,14 +170,14 @@ fn advance_follows_the_policys_rollout() {
 fn learner_round_trips_bit_exactly() {
     let cfg = smooth_task();
     let prm = Params::from_config(&cfg);
-    let apg = ApgConfig { horizon: 20, ..ApgConfig::default() };
+    let apg = ApgConfig { horizon: 20, ..cfg.apg.clone() };
     let pool = pool();
-    let mut a = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 3).unwrap();
+    let mut a = ApgLearner::new(&apg, &Device::Cpu, 3).unwrap();
     a.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("apg.safetensors");
     a.save(&path).unwrap();
-    let mut b = ApgLearner::load(&path, &cfg.sac, &apg, &Device::Cpu).unwrap();
+    let mut b = ApgLearner::load(&path, &apg, &Device::Cpu).unwrap();
     assert_eq!(b.iterations(), 1);
     let sa = a.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
     let sb = b.update(&starts(&prm), &[1.0; 3], &prm, &pool).unwrap();
@@ -193,13 +193,13 @@ fn learner_round_trips_bit_exactly() {
 #[test]
 fn apg_improves_on_the_pd_controller() {
     let mut cfg = smooth_task();
-    cfg.sac.actor_out_init_scale = 0.0;
-    cfg.sac.activation = Activation::Relu;
+    cfg.apg.actor_out_init_scale = 0.0;
+    cfg.apg.activation = Activation::Relu;
     cfg.task.residual_scale = 0.6;
     let prm = Params::from_config(&cfg);
-    let apg = ApgConfig { horizon: 120, lr: 1e-2, ..ApgConfig::default() };
+    let apg = ApgConfig { horizon: 120, lr: 1e-2, ..cfg.apg.clone() };
     let pool = pool();
-    let mut l = ApgLearner::new(&cfg.sac, &apg, &Device::Cpu, 0).unwrap();
+    let mut l = ApgLearner::new(&apg, &Device::Cpu, 0).unwrap();
     let s0: Vec<EnvState> = (0..16u32).map(|i| cspr::env::rng::reset_state(5, i, 0, &prm)).collect();
     let w = vec![1.0; s0.len()];
     let first = l.update(&s0, &w, &prm, &pool).unwrap();

@@ -176,3 +176,20 @@ fn each_message_names_its_own_field() {
     let err = Config::default().with_overrides(&["task.k3=nan".to_string()], "test").unwrap_err().to_string();
     assert!(err.contains("`task.k3`"), "{err}");
 }
+
+#[test]
+fn the_trained_actor_takes_its_shape_from_the_learners_section() {
+    let mut c = Config::default();
+    c.apg.actor_hidden = vec![8];
+    c.apg.actor_out_init_scale = 0.0;
+    assert_eq!(c.actor_shape().hidden, &[256, 256]);
+    c.train.algorithm = cspr::config::Algorithm::Apg;
+    assert_eq!(c.actor_shape().hidden, &[8]);
+    assert_eq!(c.actor_shape().out_init_scale, 0.0);
+    let apg = Config::from_file(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/apg-pd.toml"))).unwrap();
+    assert_eq!(apg.actor_shape().hidden, &[128, 128]);
+    let err = Config::from_toml("[apg]\nactor_hidden = []\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("`apg.actor_hidden`"), "{err}");
+    let err = Config::from_toml("[apg]\nlog_std_min = 3.0\n", "a.toml").unwrap_err().to_string();
+    assert!(err.contains("`apg.log_std_min`"), "{err}");
+}

@@ -6,7 +6,9 @@ use cspr::config::{Backend, Config, Workspace};
 use cspr::env::{ACT_DIM, OBS_DIM};
 use cspr::eval::{evaluate, Driver, EvalSet};
 use cspr::rollout::{rollout, Drive};
-use cspr::sac::{Activation, Actor, Dense, Kernels, Mlp};
+use cspr::config::Activation;
+use cspr::nn::{Dense, Kernels, Mlp};
+use cspr::sac::Actor;
 
 /// An actor whose deterministic action is tanh(-10) ~ -1 everywhere: zero tension, free fall.
 fn falling_actor() -> Actor {

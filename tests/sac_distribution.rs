@@ -3,7 +3,7 @@
 //! against a histogram of its own samples.
 use candle_core::{Device, Tensor};
 use cspr::sac::distribution::SquashedGaussian;
-use cspr::sac::Kernels;
+use cspr::nn::Kernels;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

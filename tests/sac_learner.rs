@@ -5,8 +5,9 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use cspr::replay::ReplayBuffer;
-use cspr::sac::Dense;
-use cspr::sac::{Activation, Actor, Batch, Kernels, Learner, Mlp, SacConfig};
+use cspr::config::Activation;
+use cspr::nn::{Dense, Kernels, Mlp};
+use cspr::sac::{Actor, Batch, Learner, SacConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

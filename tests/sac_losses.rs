@@ -4,8 +4,9 @@
 //! generic candle ops) and both activations.
 use candle_core::{Device, Tensor};
 use cspr::sac::losses::{actor_loss, alpha_loss, critic_loss, critic_target};
-use cspr::sac::{Dense, MlpGrads};
-use cspr::sac::{Activation, Actor, Batch, Critic, Kernels, Mlp};
+use cspr::config::Activation;
+use cspr::nn::{Dense, Kernels, Mlp, MlpGrads};
+use cspr::sac::{Actor, Batch, Critic};
 
 const KERNELS: [Kernels; 2] = [Kernels::CpuFused, Kernels::Generic];
 const LN_SQRT_2PI: f64 = 0.918_938_533_204_672_7;

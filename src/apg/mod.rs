@@ -1,8 +1,8 @@
 //! Analytic policy gradients (Brax's APG; SHAC without its critic): the deterministic actor is
 //! trained on the exact gradient of the task's mean reward over a rollout of `apg.horizon`
 //! steps, taken by backpropagation through the physics (the step Jacobians of
-//! `env::jacobian`, on the f64 reference) and through the actor (the explicit backward pass of
-//! `sac::Mlp`).
+//! `env::jacobian`, on the f64 reference) and through the actor (SAC's policy network, of
+//! `[apg]`'s shape, by the explicit backward pass of `nn::Mlp`).
 //!
 //! Where SAC learns a critic of the return and follows it, this follows the return itself: for
 //! a smooth, deterministic, fully known robot the gradient is exact up to the kinks of the step,
@@ -20,15 +20,13 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::config::{ApgConfig, MatmulPrecision, SacConfig};
+use crate::config::{ApgConfig, MatmulPrecision};
 use crate::env::dynamics::{observation, EnvState, Params};
 use crate::env::jacobian::{observation_jacobian, step_derivatives, StepDerivatives, STATE_DIM};
 use crate::env::{ACT_DIM, OBS_DIM};
 use crate::io::tensorfile::{TensorFile, TensorFileWriter};
-use crate::sac::adam::{Adam, AdamConfig};
-use crate::sac::kernels::Kernels;
-use crate::sac::params::StateSource;
-use crate::sac::{Actor, MlpGrads};
+use crate::nn::{Adam, AdamConfig, Kernels, MlpGrads, MlpTape, StateSource};
+use crate::sac::Actor;
 
 /// What one rollout measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -51,7 +49,7 @@ struct StepRecord {
     /// Per environment, while it is live: the step's derivatives and `d obs / d x` before it.
     live: Vec<Option<(StepDerivatives, [[f64; STATE_DIM]; OBS_DIM])>>,
     actions: Vec<[f64; ACT_DIM]>,
-    tape: crate::sac::MlpTape,
+    tape: MlpTape,
     /// The step's weight in the objective.
     weight: f64,
 }
@@ -247,21 +245,20 @@ const ITERATIONS: &str = "apg.iterations";
 const ADAM_STEP: &str = "apg.adam.step";
 
 impl ApgLearner {
-    /// A fresh actor of `sac`'s shape (seeded like SAC's: `Learner::new` draws from the same
-    /// stream), Adam at `apg.lr`.
-    pub fn new(sac: &SacConfig, apg: &ApgConfig, device: &Device, seed: u64) -> Result<Self> {
+    /// A fresh actor of `apg`'s shape (seeded like SAC's: `Learner::new` draws from the same
+    /// stream, so the same shape and seed give the same first actor), Adam at `apg.lr`.
+    pub fn new(apg: &ApgConfig, device: &Device, seed: u64) -> Result<Self> {
         let src = StateSource::Fresh { seed, aliases: Vec::new() };
-        Self::build(sac, apg, device, &src)
+        Self::build(apg, device, &src)
     }
 
-    fn build(sac: &SacConfig, apg: &ApgConfig, device: &Device, src: &StateSource) -> Result<Self> {
-        let kernels = Kernels::for_device(device, sac.generic_kernels);
+    fn build(apg: &ApgConfig, device: &Device, src: &StateSource) -> Result<Self> {
+        let kernels = Kernels::for_device(device, apg.generic_kernels);
         let vb = src.var_builder(device);
-        let mut actor_cfg = sac.clone();
-        actor_cfg.matmul = MatmulPrecision::F32;
-        let actor = Actor::new(&vb.pp("actor"), OBS_DIM, ACT_DIM, &actor_cfg, kernels)?;
+        // f32 matmuls: the gradient is exact, and `rollout_gradient` refuses anything else.
+        let actor = Actor::with_shape(&vb.pp("actor"), OBS_DIM, ACT_DIM, &apg.actor_shape(), kernels)?;
         let params = actor.mlp().params();
-        let adam_cfg = AdamConfig { lr: apg.lr, beta1: sac.adam_beta1, beta2: sac.adam_beta2, eps: sac.adam_eps };
+        let adam_cfg = AdamConfig { lr: apg.lr, beta1: apg.adam_beta1, beta2: apg.adam_beta2, eps: apg.adam_eps };
         let mut adam = Adam::new(adam_cfg, &params, kernels)?;
         let am = vb.pp("adam");
         for (i, p) in params.iter().enumerate() {
@@ -319,9 +316,9 @@ impl ApgLearner {
         w.write(path, None)
     }
 
-    /// A learner saved by [`ApgLearner::save`], for `sac`'s actor shape and `apg`.
-    pub fn load(path: &Path, sac: &SacConfig, apg: &ApgConfig, device: &Device) -> Result<Self> {
+    /// A learner saved by [`ApgLearner::save`], for `apg` (its actor's shape included).
+    pub fn load(path: &Path, apg: &ApgConfig, device: &Device) -> Result<Self> {
         let f = TensorFile::read(path)?;
-        Self::build(sac, apg, device, &StateSource::File(&f)).with_context(|| format!("cannot load {}", path.display()))
+        Self::build(apg, device, &StateSource::File(&f)).with_context(|| format!("cannot load {}", path.display()))
     }
 }

@@ -23,7 +23,7 @@ use serde::Serialize;
 use super::process_cpu_ns;
 use crate::replay::ReplayBuffer;
 use crate::config::MatmulPrecision;
-use crate::sac::kernels::{matmul, Kernels};
+use crate::nn::kernels::{matmul, Kernels};
 use crate::sac::losses::RowSplit;
 use crate::sac::{Learner, SacConfig};
 
@@ -252,7 +252,7 @@ pub fn bench_sac(spec: &SacBenchSpec, device: &Device, json: bool, out: &mut dyn
             hidden: spec.hidden.clone(),
             matmul: match precision {
                 MatmulPrecision::F32 => "f32".into(),
-                MatmulPrecision::Bf16 if crate::sac::kernels::bf16_available() => "bf16".into(),
+                MatmulPrecision::Bf16 if crate::nn::kernels::bf16_available() => "bf16".into(),
                 MatmulPrecision::Bf16 => "bf16_fallback_f32".into(),
             },
             batch: b,

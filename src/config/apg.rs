@@ -1,15 +1,15 @@
 //! `[apg]`: analytic policy gradients (`train.algorithm = "apg"`).
 use serde::{Deserialize, Serialize};
 
-use super::{require, Bound};
+use super::{check_layers, require, Activation, Bound, SacConfig};
 
 /// Analytic policy gradients (`train.algorithm = "apg"`): each iteration rolls the deterministic
 /// actor out from `train.num_envs` fresh start/target pairs for `horizon` steps on the f64
 /// reference physics, backpropagates the mean reward (the task's reward, `task.reward` and its
 /// penalties) through the steps (their Jacobians, `env::jacobian`) and the actor, and takes one
-/// Adam step. The actor's shape is `sac.actor_hidden` / `sac.activation` /
-/// `sac.actor_out_init_scale`, the network SAC trains and `cspr eval` runs; its log-std head is
-/// not trained. An iteration counts `num_envs * horizon` env steps against `train.*`'s
+/// Adam step. The actor is SAC's network (`cspr eval` runs either), of this section's shape
+/// (`actor_hidden`, `activation`, `actor_out_init_scale`; nothing of `[sac]` is used); its
+/// log-std head is not trained. An iteration counts `num_envs * horizon` env steps against `train.*`'s
 /// intervals and limits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -36,10 +36,33 @@ pub struct ApgConfig {
     /// Weight of a tail pair's rewards against a fresh pair's 1 (the rest of the episode that
     /// its window stands for, over the pairs that sample it).
     pub tail_weight: f64,
+    /// The actor's hidden layers (Table 1: [256, 256], as `sac.actor_hidden`).
+    pub actor_hidden: Vec<usize>,
+    /// Hidden activation of the actor.
+    pub activation: Activation,
+    /// The actor's output layer starts uniform in `±scale / sqrt(fan_in)` (1: PyTorch's
+    /// `nn.Linear`; 0: exactly zero, so the first policy's action is 0: with a residual action,
+    /// the base controller itself).
+    pub actor_out_init_scale: f64,
+    /// Clamp of the actor's log-std output: untrained here, but part of the exported policy (a
+    /// sampling reader of the file uses it).
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    /// Adam beta1.
+    pub adam_beta1: f64,
+    /// Adam beta2.
+    pub adam_beta2: f64,
+    /// Adam epsilon.
+    pub adam_eps: f64,
+    /// Compute with stock candle ops only (the path non-CPU devices take), even on the CPU,
+    /// instead of the fused CPU kernels. For testing that path; slower.
+    pub generic_kernels: bool,
 }
 
 impl Default for ApgConfig {
     fn default() -> Self {
+        // The actor's defaults are SAC's: one network, whichever learner trains it.
+        let sac = SacConfig::default();
         Self {
             horizon: 400,
             lr: 1e-3,
@@ -48,11 +71,31 @@ impl Default for ApgConfig {
             terminal_steps: 0,
             tail_envs: 0,
             tail_weight: 1.0,
+            actor_hidden: sac.actor_hidden,
+            activation: sac.activation,
+            actor_out_init_scale: sac.actor_out_init_scale,
+            log_std_min: sac.log_std_min,
+            log_std_max: sac.log_std_max,
+            adam_beta1: sac.adam_beta1,
+            adam_beta2: sac.adam_beta2,
+            adam_eps: sac.adam_eps,
+            generic_kernels: sac.generic_kernels,
         }
     }
 }
 
 impl ApgConfig {
+    /// The actor's shape: `actor_hidden`, `activation`, `actor_out_init_scale`, the log-std clamp.
+    pub fn actor_shape(&self) -> super::ActorShape<'_> {
+        super::ActorShape {
+            hidden: &self.actor_hidden,
+            activation: self.activation,
+            out_init_scale: self.actor_out_init_scale,
+            log_std_min: self.log_std_min,
+            log_std_max: self.log_std_max,
+        }
+    }
+
     /// Range checks the type system cannot express; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
         if self.horizon == 0 {
@@ -63,6 +106,12 @@ impl ApgConfig {
         if !(self.grad_discount > 0.0 && self.grad_discount <= 1.0) {
             return Err(format!("`apg.grad_discount` must be in (0, 1], got {}", self.grad_discount));
         }
-        require(&[("apg.tail_weight", self.tail_weight)], Bound::NonNegative)
+        require(&[("apg.tail_weight", self.tail_weight)], Bound::NonNegative)?;
+        check_layers("apg.actor_hidden", &self.actor_hidden)?;
+        require(&[("apg.actor_out_init_scale", self.actor_out_init_scale)], Bound::NonNegative)?;
+        if self.log_std_min >= self.log_std_max {
+            return Err("`apg.log_std_min` must be below `apg.log_std_max`".into());
+        }
+        Ok(())
     }
 }

@@ -48,6 +48,18 @@ pub struct Config {
     pub apg: ApgConfig,
 }
 
+/// What makes an actor's network, from the section of the learner that trains it
+/// ([`Config::actor_shape`]): its hidden layers, their activation, the scale of the output
+/// layer's initialisation and the clamp of its log-std.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActorShape<'a> {
+    pub hidden: &'a [usize],
+    pub activation: Activation,
+    pub out_init_scale: f64,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+}
+
 /// The embedded default configuration (`configs/fast.toml`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../configs/fast.toml");
 
@@ -101,6 +113,15 @@ impl Config {
         let cfg: Config = toml::from_str(&text).map_err(|e| ConfigError::new("--set", e.to_string()))?;
         cfg.validate().map_err(|m| ConfigError::new("--set", m))?;
         Ok(cfg)
+    }
+
+    /// The shape of the actor this config trains (and exports): `[apg]`'s for
+    /// `train.algorithm = "apg"`, `[sac]`'s otherwise.
+    pub fn actor_shape(&self) -> ActorShape<'_> {
+        match self.train.algorithm {
+            Algorithm::Apg => self.apg.actor_shape(),
+            Algorithm::Sac => self.sac.actor_shape(),
+        }
     }
 
     pub fn to_toml(&self) -> String {

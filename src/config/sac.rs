@@ -87,6 +87,17 @@ pub struct SacConfig {
 }
 
 impl SacConfig {
+    /// The actor's shape: `actor_hidden`, `activation`, `actor_out_init_scale`, the log-std clamp.
+    pub fn actor_shape(&self) -> super::ActorShape<'_> {
+        super::ActorShape {
+            hidden: &self.actor_hidden,
+            activation: self.activation,
+            out_init_scale: self.actor_out_init_scale,
+            log_std_min: self.log_std_min,
+            log_std_max: self.log_std_max,
+        }
+    }
+
     /// The discount of the critics' bootstrap: gamma^n_step.
     pub fn bootstrap_discount(&self) -> f64 {
         self.gamma.powi(self.n_step as i32)

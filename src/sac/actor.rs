@@ -4,10 +4,18 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use super::distribution::SquashedGaussian;
-use super::kernels::Kernels;
-use super::mlp::Mlp;
-use crate::config::SacConfig;
+use crate::config::{ActorShape, SacConfig};
+use crate::nn::{Kernels, Mlp};
 use anyhow::ensure;
+
+/// The network of `shape`: `[obs_dim, hidden.., 2 act_dim]`, parameters from `vb` (drawn in
+/// the same order for every learner, so a shape and a seed give the same first actor).
+fn shape_mlp(shape: &ActorShape, vb: &VarBuilder, obs_dim: usize, act_dim: usize, kernels: Kernels) -> anyhow::Result<Mlp> {
+    let mut sizes = vec![obs_dim];
+    sizes.extend(shape.hidden);
+    sizes.push(2 * act_dim);
+    Mlp::with_out_init(vb, &sizes, 1, shape.activation, kernels, shape.out_init_scale)
+}
 
 /// The policy network: an MLP giving `[mean | log_std]` of a diagonal Gaussian whose sample is
 /// squashed by tanh (the paper's eq. 9). `log_std` is clamped to `[log_std_min, log_std_max]`.
@@ -21,11 +29,15 @@ pub struct Actor {
 impl Actor {
     /// The actor of `cfg` (`[obs_dim, actor_hidden.., 2 act_dim]`), parameters from `vb`.
     pub fn new(vb: &VarBuilder, obs_dim: usize, act_dim: usize, cfg: &SacConfig, kernels: Kernels) -> anyhow::Result<Self> {
-        let mut sizes = vec![obs_dim];
-        sizes.extend(&cfg.actor_hidden);
-        sizes.push(2 * act_dim);
-        let mlp = Mlp::with_out_init(vb, &sizes, 1, cfg.activation, kernels, cfg.actor_out_init_scale)?.with_precision(cfg.matmul);
+        let mlp = shape_mlp(&cfg.actor_shape(), vb, obs_dim, act_dim, kernels)?.with_precision(cfg.matmul);
         Self::from_mlp(mlp, act_dim, cfg.log_std_min, cfg.log_std_max)
+    }
+
+    /// The actor of `shape`, f32 matmuls, parameters from `vb` (a learner other than SAC's:
+    /// `apg`, whose section holds the shape).
+    pub fn with_shape(vb: &VarBuilder, obs_dim: usize, act_dim: usize, shape: &ActorShape, kernels: Kernels) -> anyhow::Result<Self> {
+        let mlp = shape_mlp(shape, vb, obs_dim, act_dim, kernels)?;
+        Self::from_mlp(mlp, act_dim, shape.log_std_min, shape.log_std_max)
     }
 
     /// An actor from an MLP with one member and `2 * act_dim` outputs.

@@ -3,8 +3,8 @@ use anyhow::{ensure, Context};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-use super::kernels::Kernels;
-use super::mlp::{Mlp, MlpGrads, MlpTape};
+use crate::nn::kernels::Kernels;
+use crate::nn::mlp::{Mlp, MlpGrads, MlpTape};
 use crate::config::SacConfig;
 
 /// The twin critics `Q_1, Q_2 (s, a)`: an [`Mlp`] with two members whose input is

@@ -13,7 +13,7 @@
 use anyhow::ensure;
 use candle_core::{DType, Tensor};
 
-use super::kernels::{cpu, Kernels};
+use crate::nn::kernels::{cpu, Kernels};
 
 const LN_2: f64 = std::f64::consts::LN_2;
 /// `ln sqrt(2 pi)`.

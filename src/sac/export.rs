@@ -7,8 +7,8 @@ use anyhow::{bail, ensure, Context};
 use candle_core::{Device, Tensor};
 
 use super::actor::Actor;
-use super::kernels::Kernels;
-use super::mlp::{Dense, Mlp};
+use crate::nn::kernels::Kernels;
+use crate::nn::mlp::{Dense, Mlp};
 use crate::config::Activation;
 use crate::io::tensorfile::{TensorFile, TensorFileWriter};
 

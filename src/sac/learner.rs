@@ -22,13 +22,13 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::actor::Actor;
-use super::adam::{Adam, AdamConfig};
+use crate::nn::adam::{Adam, AdamConfig};
 use super::critic::Critic;
 use super::export::activation_name;
-use super::kernels::{ensure_finite, Kernels};
+use crate::nn::kernels::{ensure_finite, Kernels};
 use super::losses;
-use super::mlp::Mlp;
-use super::params::StateSource;
+use crate::nn::mlp::Mlp;
+use crate::nn::params::StateSource;
 use super::Batch;
 use crate::config::SacConfig;
 use crate::io::tensorfile::{put_rng, TensorFile, TensorFileWriter};
@@ -249,7 +249,7 @@ impl Learner {
                 .num_threads(threads - 1)
                 .thread_name(|i| format!("cspr-learner-{i}"))
                 // The pool's threads only run the learner's work: they flush denormals for good.
-                .start_handler(|_| std::mem::forget(crate::sac::kernels::FlushDenormals::new()))
+                .start_handler(|_| std::mem::forget(crate::nn::kernels::FlushDenormals::new()))
                 .build()
                 .map_err(|e| anyhow::anyhow!("cannot start {threads} learner threads: {e}"))?;
             Some(std::sync::Arc::new(pool))
@@ -347,7 +347,7 @@ impl Learner {
 
     /// The update itself, on well-formed noise. On error nothing changed.
     fn update_on(&mut self, batch: &Batch, eps_pi: &Tensor, eps_next: &Tensor) -> anyhow::Result<UpdateStats> {
-        let _ftz = crate::sac::kernels::FlushDenormals::new();
+        let _ftz = crate::nn::kernels::FlushDenormals::new();
         batch.check(self.obs_dim, self.act_dim)?;
         ensure_finite(&batch.tensors().map(|t| t.clone()), "the batch", self.kernels)?;
         let cfg = &self.cfg;

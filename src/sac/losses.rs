@@ -12,7 +12,7 @@ use candle_core::{DType, Tensor};
 use super::distribution::SquashedSample;
 use super::actor::Actor;
 use super::critic::Critic;
-use super::mlp::MlpGrads;
+use crate::nn::mlp::MlpGrads;
 use super::Batch;
 
 /// The critic's regression target, eq. 14 with clipped double-Q and the soft value:
@@ -275,7 +275,7 @@ impl RowSplit<'_> {
         f: impl Fn(std::ops::Range<usize>) -> anyhow::Result<T> + Sync,
     ) -> anyhow::Result<Vec<T>> {
         let parts = self.part_ranges(n);
-        super::kernels::fork_join(self.pool, parts.len(), |i| f(parts[i].clone())).into_iter().collect()
+        crate::nn::kernels::fork_join(self.pool, parts.len(), |i| f(parts[i].clone())).into_iter().collect()
     }
 }
 

@@ -1,30 +1,22 @@
-//! Soft Actor-Critic in candle. Who uses whom, bottom up:
+//! Soft Actor-Critic in candle, on the networks, kernels and Adam of `nn/`. Who uses whom,
+//! bottom up:
 //!
-//! - [`kernels`] (the leaf): matmuls and element-wise passes, fused CPU loops or stock candle ops;
-//! - [`mlp`]: the MLP with its explicit backward pass (members stacked for the twin critics);
 //! - [`distribution`]: the squashed Gaussian of the paper's eq. 9 and its log-density;
 //! - [`actor`] (the tanh-Gaussian policy), [`critic`] (the twin critics), [`export`] (the actor
-//!   as a file a user loads elsewhere), [`adam`] (Adam without weight decay, checkpointable);
+//!   as a file a user loads elsewhere);
 //! - [`losses`]: critic target, critic, actor and temperature losses as pure functions;
-//! - [`params`]: where a learner's state comes from (fresh or a file), through one `VarBuilder`;
 //! - [`learner`]: the [`Learner`] that owns all state, orders the steps, saves and loads it.
 pub mod actor;
-pub mod adam;
 pub mod critic;
 pub mod distribution;
 pub mod export;
-pub mod kernels;
 pub mod learner;
 pub mod losses;
-pub mod mlp;
-pub mod params;
 
-pub use crate::config::{Activation, SacConfig};
+pub use crate::config::SacConfig;
 pub use actor::Actor;
 pub use critic::Critic;
-pub use kernels::Kernels;
 pub use learner::{Learner, UpdateStats};
-pub use mlp::{Dense, Mlp, MlpGrads, MlpTape};
 
 use candle_core::Tensor;
 

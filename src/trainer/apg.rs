@@ -51,7 +51,7 @@ impl ApgTrainer {
     pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
         refuse_existing_run(dir)?;
         let device = crate::device::open(cfg.train.device)?;
-        let learner = ApgLearner::new(&cfg.sac, &cfg.apg, &device, cfg.train.seed)?;
+        let learner = ApgLearner::new(&cfg.apg, &device, cfg.train.seed)?;
         let mut t = Self::assemble(cfg.clone(), dir, device, learner, TrainerState::fresh(cfg))?;
         t.metrics = Some(start_run_dir(cfg, dir, group)?);
         Ok(t)
@@ -63,7 +63,7 @@ impl ApgTrainer {
         let device = crate::device::open(cfg.train.device)?;
         let load = |ckpt: &Path| -> Result<Self> {
             let st = load_trainer_state(ckpt)?;
-            let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.sac, &cfg.apg, &device)?;
+            let learner = ApgLearner::load(&ckpt.join(LEARNER_FILE), &cfg.apg, &device)?;
             Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
         };
         let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;

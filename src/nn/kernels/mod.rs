@@ -1,4 +1,4 @@
-//! The numerical kernels every part of the learner uses (a leaf: it uses nothing of `sac`):
+//! The numerical kernels every part of the learner uses (a leaf: it uses nothing of `nn` or the learners):
 //! matrix products, the element-wise passes of the networks (bias + activation and its
 //! backward, column sums), finiteness checks; in two implementations, [`Kernels::CpuFused`]
 //! (fused loops over CPU storage, `cpu.rs`, and `gemm` called directly, single-threaded, so that

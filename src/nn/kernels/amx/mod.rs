@@ -7,7 +7,7 @@
 //! with `tdpbf16ps` (f32 accumulation) and written as f32 to a row-major C.
 //!
 //! ```text
-//! use cspr::sac::kernels::amx::{amx_available, matmul, AmxScratch, MatMut, MatRef};
+//! use cspr::nn::kernels::amx::{amx_available, matmul, AmxScratch, MatMut, MatRef};
 //! let (b, i, o) = (256, 128, 64);
 //! let x = vec![1.0f32; b * i];
 //! let w = vec![0.5f32; i * o];

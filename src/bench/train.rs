@@ -6,6 +6,7 @@
 //! threshold (or none), final error, updates, env steps; JSON lines, a table, a plot.
 use crate::config::{Config, ConfigError};
 use crate::metrics::read_metrics;
+use crate::plot::{band, figure, Band, Panel};
 use crate::trainer::{AnyTrainer, NoProgress};
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -192,4 +193,30 @@ pub fn table(rows: &[StudyRow]) -> String {
         ));
     }
     s
+}
+
+/// The scaling study's figure: final error on the holdable targets against wall time, one curve
+/// per cell (mean and spread over its seeds).
+pub fn plot_study(rows: &[StudyRow], out: &Path) -> Result<()> {
+    let mut cells: std::collections::BTreeMap<String, Vec<Vec<(f64, f64)>>> = Default::default();
+    for r in rows {
+        let name: Vec<String> = r.cell.iter().map(|(k, v)| format!("{}={v}", k.rsplit('.').next().unwrap_or(k))).collect();
+        let curve: Vec<(f64, f64)> = read_metrics(&r.dir.join("metrics.csv"))?
+            .iter()
+            .filter_map(|m| m.eval_holdable_final_error.map(|e| (m.wall_s, e)))
+            .collect();
+        cells.entry(name.join(" ")).or_default().push(curve);
+    }
+    let bands: Vec<Band> = cells.iter().map(|(k, cs)| (k.clone(), cs.len(), band(&cs.iter().collect::<Vec<_>>()))).collect();
+    figure(
+        out,
+        &[Panel {
+            title: "Scaling study: quality against wall time".into(),
+            xlabel: "wall time (s)".into(),
+            ylabel: "final error, holdable targets (mm)".into(),
+            bands,
+            log_y: true,
+            y_scale: 1e3,
+        }],
+    )
 }

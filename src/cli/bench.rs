@@ -124,7 +124,7 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             let rows = train::run_study(&base, &name, &spec, &mut lock)?;
             let md = train::table(&rows);
             crate::io::write_atomic(&out.join("study.md"), md.as_bytes())?;
-            crate::plot::plot_study(&rows, &out.join("study.png"))?;
+            train::plot_study(&rows, &out.join("study.png"))?;
             eprint!("{md}");
             Ok(())
         }

@@ -1,123 +1,11 @@
-//! `cspr plot`: training reward against env steps (mean and spread across the seeds of a group,
-//! the paper's Fig. 4) beside the evaluation error against the step of the episode (Fig. 5);
-//! groups drawn together compare settings (Fig. 6: Euler against RK4).
-use crate::metrics::{read_metrics, MetricsRow};
+//! Drawing: panels of mean ± std bands side by side in one PNG or SVG (plotters), with log axes
+//! that keep the spread visible. Knows nothing of runs: it draws the bands it is given.
 use anyhow::{bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-
-/// One run directory's curves.
-pub struct RunCurves {
-    pub dir: PathBuf,
-    pub group: String,
-    /// (env_steps, reward_mean)
-    pub reward: Vec<(f64, f64)>,
-    /// (time s, mean error m) of the final evaluation.
-    pub eval_error: Vec<(f64, f64)>,
-    /// (env steps, final error m) of each evaluation during training.
-    pub evals: Vec<(f64, f64)>,
-    /// `seed` in its run.json.
-    pub seed: Option<u64>,
-    /// The last row of metrics.csv (None: no rows).
-    pub last: Option<MetricsRow>,
-}
-
-/// The group of a run: `group` in its run.json (`info`; the config's name), else its directory
-/// name with a trailing `seed-N` stripped to the parent's name.
-fn group_of(dir: &Path, info: Option<&serde_json::Value>) -> String {
-    if let Some(g) = info.and_then(|v| v.get("group")).and_then(|g| g.as_str()) {
-        return g.to_string();
-    }
-    let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    if name.starts_with("seed-") {
-        if let Some(parent) = dir.parent().and_then(|p| p.file_name()) {
-            return parent.to_string_lossy().to_string();
-        }
-    }
-    name
-}
-
-pub fn load_run(dir: &Path) -> Result<RunCurves> {
-    let metrics = dir.join("metrics.csv");
-    if !metrics.exists() {
-        bail!("{} is not a run directory (no metrics.csv)", dir.display());
-    }
-    let mut rows = read_metrics(&metrics)?;
-    let reward = rows.iter().map(|r| (r.env_steps as f64, r.reward_mean)).collect();
-    let evals = crate::metrics::evaluations(&rows);
-    let mut eval_error = vec![];
-    let steps = dir.join("eval_steps.csv");
-    if steps.exists() {
-        let mut rdr = csv::Reader::from_path(&steps).with_context(|| format!("cannot read {}", steps.display()))?;
-        for rec in rdr.records() {
-            let rec = rec.with_context(|| format!("malformed {}", steps.display()))?;
-            let t: f64 = rec.get(1).unwrap_or("nan").parse().unwrap_or(f64::NAN);
-            let e: f64 = rec.get(2).unwrap_or("nan").parse().unwrap_or(f64::NAN);
-            if t.is_finite() && e.is_finite() {
-                eval_error.push((t, e));
-            }
-        }
-    }
-    let info = std::fs::read_to_string(dir.join("run.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-    Ok(RunCurves {
-        dir: dir.to_path_buf(),
-        group: group_of(dir, info.as_ref()),
-        reward,
-        eval_error,
-        evals,
-        seed: info.as_ref().and_then(|v| v.get("seed")).and_then(|s| s.as_u64()),
-        last: rows.pop(),
-    })
-}
-
-/// Mean and (population) standard deviation.
-pub fn mean_std(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = v.iter().sum::<f64>() / v.len() as f64;
-    (m, (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64).sqrt())
-}
-
-/// Mean and standard deviation (population) across curves, point by point over their common length.
-pub fn band<C: AsRef<[(f64, f64)]>>(curves: &[C]) -> Vec<(f64, f64, f64)> {
-    let len = curves.iter().map(|c| c.as_ref().len()).min().unwrap_or(0);
-    (0..len)
-        .map(|i| {
-            let (m, s) = mean_std(&curves.iter().map(|c| c.as_ref()[i].1).collect::<Vec<_>>());
-            (curves[0].as_ref()[i].0, m, s)
-        })
-        .collect()
-}
-
-pub fn plot_runs(dirs: &[PathBuf], out: &Path) -> Result<()> {
-    if dirs.is_empty() {
-        bail!("plot needs at least one run directory");
-    }
-    let runs: Vec<RunCurves> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
-    let mut groups: BTreeMap<String, Vec<&RunCurves>> = BTreeMap::new();
-    for r in &runs {
-        groups.entry(r.group.clone()).or_default().push(r);
-    }
-    let reward_bands: Vec<Band> = groups
-        .iter()
-        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.reward).collect::<Vec<_>>())))
-        .collect();
-    let error_bands: Vec<Band> = groups
-        .iter()
-        .filter(|(_, runs)| runs.iter().all(|r| !r.eval_error.is_empty()))
-        .map(|(g, runs)| (g.clone(), runs.len(), band(&runs.iter().map(|r| &r.eval_error).collect::<Vec<_>>())))
-        .collect();
-    let panels = [
-        Panel { title: "Training reward (mean ± std over runs)".into(), xlabel: "environment steps".into(), ylabel: "mean reward per step".into(), bands: reward_bands, log_y: false, y_scale: 1.0 },
-        Panel { title: "Evaluation error during the episode".into(), xlabel: "time in episode (s)".into(), ylabel: "mean distance to target (mm)".into(), bands: error_bands, log_y: true, y_scale: 1e3 },
-    ];
-    figure(out, &panels)
-}
+const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 
 /// One curve of a panel: its name, how many runs it averages, and (x, mean, std) points.
 pub type Band = (String, usize, Vec<(f64, f64, f64)>);
@@ -169,32 +57,6 @@ where
         panel(area, &p.title, &p.xlabel, &p.ylabel, &p.bands, p.log_y, p.y_scale)?;
     }
     Ok(())
-}
-
-/// The scaling study's figure: final error on the holdable targets against wall time, one curve
-/// per cell (mean and spread over its seeds).
-pub fn plot_study(rows: &[crate::bench::train::StudyRow], out: &Path) -> Result<()> {
-    let mut cells: BTreeMap<String, Vec<Vec<(f64, f64)>>> = BTreeMap::new();
-    for r in rows {
-        let name: Vec<String> = r.cell.iter().map(|(k, v)| format!("{}={v}", k.rsplit('.').next().unwrap_or(k))).collect();
-        let curve: Vec<(f64, f64)> = read_metrics(&r.dir.join("metrics.csv"))?
-            .iter()
-            .filter_map(|m| m.eval_holdable_final_error.map(|e| (m.wall_s, e)))
-            .collect();
-        cells.entry(name.join(" ")).or_default().push(curve);
-    }
-    let bands: Vec<Band> = cells.iter().map(|(k, cs)| (k.clone(), cs.len(), band(&cs.iter().collect::<Vec<_>>()))).collect();
-    figure(
-        out,
-        &[Panel {
-            title: "Scaling study: quality against wall time".into(),
-            xlabel: "wall time (s)".into(),
-            ylabel: "final error, holdable targets (mm)".into(),
-            bands,
-            log_y: true,
-            y_scale: 1e3,
-        }],
-    )
 }
 
 fn panel<DB: DrawingBackend>(

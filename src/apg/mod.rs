@@ -148,7 +148,7 @@ pub fn rollout_gradient(
         let g = g.context("the actor's backward pass gave no parameter gradient")?;
         grads = Some(match grads {
             None => g,
-            Some(acc) => acc.add(&g, mlp.kernels)?,
+            Some(acc) => acc.add(&g, mlp.kernels())?,
         });
         let d_obs = d_obs.context("the actor's backward pass gave no input gradient")?.squeeze(0)?.to_vec2::<f32>()?;
         for (i, l) in rec.live.iter().enumerate() {
@@ -295,7 +295,7 @@ impl ApgLearner {
         self.adam.cfg.lr = self.cfg.lr * self.lr_scale;
         let step = self.adam.propose(&self.actor.mlp().params(), &g)?;
         let params = self.adam.commit(step);
-        self.actor.mlp.set_params(params)?;
+        self.actor.set_params(params)?;
         self.iterations += 1;
         Ok(stats)
     }

@@ -177,6 +177,11 @@ impl Mlp {
         self.activation
     }
 
+    /// The kernels it computes with.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
     pub fn device(&self) -> &Device {
         self.layers[0].weight.device()
     }

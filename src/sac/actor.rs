@@ -61,6 +61,12 @@ impl Actor {
         &self.mlp
     }
 
+    /// Replace the network's parameters (order of `Mlp::params`; shapes checked): a learner
+    /// other than SAC's (`apg`) steps the actor through this.
+    pub fn set_params(&mut self, params: Vec<Tensor>) -> anyhow::Result<()> {
+        self.mlp.set_params(params)
+    }
+
     /// `[B, 2 * act_dim]`: `[mean | unclamped log_std]`.
     pub fn head(&self, obs: &Tensor) -> anyhow::Result<Tensor> {
         Ok(self.mlp.forward(obs)?.squeeze(0)?)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Copy what `cspr report` reads from every run directory under SRC (config.toml, run.json,
-# metrics.csv, eval.json, eval_steps.csv; no checkpoints, no policies) into the same layout under
-# DST, so the figures can be redrawn from the repository:  scripts/collect-runs.sh runs/repro docs/repro/runs
+# metrics.csv, eval.json, eval_steps.csv, eval_episodes.csv; no checkpoints, no policies) into the same layout under
+# DST, so the figures can be redrawn from the repository:  scripts/collect-runs.sh runs/repro results/repro/runs
 set -euo pipefail
 src=${1:?usage: collect-runs.sh SRC DST}
 dst=${2:?usage: collect-runs.sh SRC DST}
@@ -13,7 +13,7 @@ find "$src" -name metrics.csv -printf '%h\n' | sort | while read -r run; do
     continue
   fi
   mkdir -p "$dst/$rel"
-  for f in config.toml run.json metrics.csv eval.json eval_steps.csv; do
+  for f in config.toml run.json metrics.csv eval.json eval_steps.csv eval_episodes.csv; do
     [ -f "$run/$f" ] && cp "$run/$f" "$dst/$rel/$f"
   done
   echo "$rel"

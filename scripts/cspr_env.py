@@ -1,15 +1,18 @@
-"""cspr's environment in numpy: its config defaults, its counter-based RNG and its physics.
+"""cspr's robot in numpy: its counter-based RNG, its physics and its tension allocation, with the
+parameters of a config as the cspr binary resolves it (`cspr config --print`).
 
-One copy for the Python tools beside cspr (sb3-peer.py, pd-headroom.py, ocp-bound.py), so that
-they all run the equations of src/env/dynamics.rs with the parameters of a cspr config.
+The one numpy model for the Python tools beside cspr (sb3-peer.py, research/pd-headroom.py,
+research/ocp-bound.py, research/squash-stats.py), so that they all run the equations of
+src/env/dynamics.rs and src/env/control.rs.
 `sb3-peer.py --parity-check CSPR` holds this copy to the cspr binary: the same pairs, and the same
 states after each step to the last bit.
 """
-import copy
 import importlib.util
 import json
 import math
 import os
+import pathlib
+import subprocess
 import sys
 
 import numpy as np
@@ -20,92 +23,40 @@ except ModuleNotFoundError:  # Python < 3.11
     import tomli as tomllib
 
 # --------------------------------------------------------------------------------------------
-# Config: cspr's defaults (src/config/parts.rs), the TOML on top, then --set overrides.
+# Config: as cspr resolves it (`cspr config --print`), so that no default is held here.
 # --------------------------------------------------------------------------------------------
 
-PAPER_BOX = {"x": [0.0, 1.0], "y": [-0.3, 0.3]}
-DEFAULTS = {
-    "robot": {"anchor1": [0.0, -0.3], "anchor2": [0.0, 0.3], "mass": 0.5, "gravity": [9.81, 0.0],
-              "t_max": 10.0, "tension_mapping": "paper"},
-    "task": {"dt": 0.005, "episode_steps": 4000, "integrator": "rk4", "reward": "r3",
-             "k1": 1.0, "k2": 1.0, "k3": 1.0, "k4": 10.0, "start_box": PAPER_BOX, "target_box": PAPER_BOX,
-             "workspace": "walls", "walls": {"x": [0.005, 1.5], "y": [-0.6, 0.6]}, "k_distance": 0.0,
-             "k_rate": 0.0, "free_box": {"x": [-3.0, 3.0], "y": [-3.0, 3.0]}, "terminate_penalty": 100.0,
-             "observation": "paper", "action": "absolute", "residual_scale": 1.0, "residual_fade": 0.0, "residual_fade_speed": 0.0,
-             "obs_error_scale": 1.0},
-    "sac": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "activation": "relu",
-            "log_std_min": -20.0, "log_std_max": 2.0, "gamma": 0.99, "n_step": 1, "tau": 0.005, "lr_actor": 1e-4,
-            "lr_critic": 1e-4, "lr_alpha": 1e-4, "adam_beta1": 0.9, "adam_beta2": 0.999, "adam_eps": 1e-8,
-            "auto_alpha": True, "alpha_init": 1.0, "target_entropy": None, "target_update_interval": 1,
-            "cpu_chunk_rows": 512, "generic_kernels": False, "matmul": "f32", "actor_out_init_scale": 1.0,
-            "actor_delay_updates": 0},
-    "train": {"algorithm": "sac", "num_envs": 1, "updates_per_iter": 1, "batch_size": 256, "total_env_steps": 200000,
-              "learning_starts": 100, "buffer_size": 50000, "backend": "cpu", "device": "cpu", "seed": 0,
-              "log_interval": 4000, "eval_interval": 20000, "checkpoint_interval": 20000,
-              "checkpoint_replay": True, "max_wall_s": 0.0, "select_best": False, "lr_schedule": "constant",
-              "lr_final_fraction": 0.1, "episode_steps": 0, "stop_final_error": 0.0, "stop_success": 0.0,
-              "threads": 0},
-    "eval": {"episodes": 100, "seed": 12345, "success_threshold": 0.01, "final_fraction": 0.1,
-             "hold_margin": 0.0, "select_episodes": 50, "backend": "train"},
-    "control": {"omega_n": 8.0, "zeta": 1.0, "reference": "step", "reference_time": 1.0},
-}
+REPO = pathlib.Path(__file__).resolve().parent.parent
 
 
-def merge(base, over):
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+def cspr_bin():
+    """The cspr binary the scripts call: $CSPR_BIN, else target/release/cspr of this checkout."""
+    b = os.environ.get("CSPR_BIN")
+    if b:
+        return b
+    p = REPO / "target" / "release" / "cspr"
+    if p.exists():
+        return str(p)
+    sys.exit("cspr binary not found: build it (cargo build --release) or set CSPR_BIN")
 
 
-def parse_value(raw):
-    """A --set value as TOML (`cspr --set`); a bare word that is not TOML is a string."""
-    try:
-        return tomllib.loads("v = " + raw)["v"]
-    except tomllib.TOMLDecodeError:
-        return raw
-
-
-def load_config(path, sets=()):
-    with open(path, "rb") as f:
-        cfg = merge(DEFAULTS, tomllib.load(f))
+def resolved_config_text(path=None, sets=()):
+    """The fully resolved config as TOML, every field: `cspr config --print [--config F] [--set k=v ...]`
+    (cspr's defaults, the file on top, then the overrides, validated as `cspr train` does)."""
+    cmd = [cspr_bin(), "config", "--print"]
+    if path is not None:
+        cmd += ["--config", str(path)]
     for s in sets:
-        key, _, raw = s.partition("=")
-        if not _:
-            sys.exit(f"--set {s!r} is not key=value")
-        node = cfg
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = parse_value(raw.strip())
-    return cfg
+        cmd += ["--set", s]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"{' '.join(cmd)}: exit {r.returncode}: {r.stderr.strip()}")
+    return r.stdout
 
 
-def toml_dump(cfg):
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
-        raise TypeError(v)
-
-    lines = []
-    for sec, body in cfg.items():
-        lines.append(f"[{sec}]")
-        for k, v in body.items():
-            if v is not None:
-                lines.append(f"{k} = {val(v)}")
-        lines.append("")
-    return "\n".join(lines)
+def load_config(path=None, sets=()):
+    """The resolved config as a dict (see resolved_config_text)."""
+    return tomllib.loads(resolved_config_text(path, sets))
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,6 +265,65 @@ def tensions_from_actions(actions, P):
     return P.t_scale * (a[:, 0] + 1.0), P.t_scale * (a[:, 1] + 1.0), invalid
 
 
+SINGULAR_DET = 1e-12  # src/env/control.rs
+
+
+def box_lsq_tensions(px, py, fx, fy, P):
+    """src/env/control.rs box_lsq_tensions, vectorized: the exact min |t1 e1 + t2 e2 - f|^2 over
+    0 <= t_i <= t_hi at positions (px, py) for the forces (fx, fy). The interior solution where it
+    exists and lies in the box, else the best of the four edges (first strictly smaller residual
+    wins, in cspr's order); non-finite results give 0. Returns (t1, t2)."""
+    (e1x, e1y), (e2x, e2y) = cable_units(px, py, P)
+    t_hi = P.t_hi
+
+    def residual(t0, t1):
+        rx = e1x * t0 + e2x * t1 - fx
+        ry = e1y * t0 + e2y * t1 - fy
+        return rx * rx + ry * ry
+
+    def edge(ex_fixed, ey_fixed, t_fixed, ex_free, ey_free):
+        n2 = ex_free * ex_free + ey_free * ey_free
+        rx, ry = fx - ex_fixed * t_fixed, fy - ey_fixed * t_fixed
+        ok = n2 > 0.0
+        return np.where(ok, np.clip((ex_free * rx + ey_free * ry) / np.where(ok, n2, 1.0), 0.0, t_hi), 0.0)
+
+    with np.errstate(all="ignore"):
+        det = e1x * e2y - e2x * e1y
+        scale = np.sqrt(e1x * e1x + e1y * e1y) * np.sqrt(e2x * e2x + e2y * e2y)
+        ok = np.abs(det) > SINGULAR_DET * scale
+        d = np.where(ok, det, 1.0)
+        i0, i1 = (fx * e2y - e2x * fy) / d, (e1x * fy - fx * e1y) / d
+        inside = ok & (i0 >= 0.0) & (i0 <= t_hi) & (i1 >= 0.0) & (i1 <= t_hi)
+        best0, best1 = np.where(inside, i0, 0.0), np.where(inside, i1, 0.0)
+        best_r = np.where(inside, residual(i0, i1), np.inf)
+        z, h = np.zeros_like(fx), np.full_like(fx, t_hi)
+        for c0, c1 in ((z, edge(e1x, e1y, z, e2x, e2y)), (h, edge(e1x, e1y, h, e2x, e2y)),
+                       (edge(e2x, e2y, z, e1x, e1y), z), (edge(e2x, e2y, h, e1x, e1y), h)):
+            r = residual(c0, c1)
+            better = r < best_r
+            best0, best1, best_r = np.where(better, c0, best0), np.where(better, c1, best1), np.where(better, r, best_r)
+        finite = np.isfinite(best0) & np.isfinite(best1)
+        return np.where(finite, best0, 0.0), np.where(finite, best1, 0.0)
+
+
+SAFETENSORS_DTYPES = {"F32": "<f4", "F64": "<f8", "U32": "<u4", "U64": "<u8", "U8": "u1"}
+
+
+def read_safetensors(path):
+    """The tensors of a safetensors file cspr wrote (policies, checkpoints) and its metadata."""
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n))
+        data = f.read()
+    out = {}
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        a, b = v["data_offsets"]
+        out[k] = np.frombuffer(data[a:b], dtype=SAFETENSORS_DTYPES[v["dtype"]]).reshape(v["shape"])
+    return out, header.get("__metadata__", {})
+
+
 def advance(s, t0, t1, P):
     """cspr's dynamics::advance on every env: integrate -> workspace -> reward -> end flags.
     Returns (reward f64, error f64, terminated bool, truncated bool)."""
@@ -351,9 +361,9 @@ def advance(s, t0, t1, P):
 
 
 def load_sb3_peer():
-    """scripts/sb3-peer.py as a module (its name has a hyphen): its SAC builder, evaluator and
-    policy loaders, for the tools that compare against it."""
-    spec = importlib.util.spec_from_file_location("sb3_peer", os.path.join(os.path.dirname(os.path.abspath(__file__)), "sb3-peer.py"))
+    """scripts/sb3-peer.py as a module (its name has a hyphen): its gym env and SAC builder, for the
+    tools that compare against it."""
+    spec = importlib.util.spec_from_file_location("sb3_peer", REPO / "scripts" / "sb3-peer.py")
     peer = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(peer)
     return peer

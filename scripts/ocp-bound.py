@@ -70,9 +70,9 @@ def closed_loop(p0, pt, plan=None):
             force = us[:, 0:1] * E[:, 0] + us[:, 1:2] * E[:, 1]
             w, z = TRACK_OMEGA, 1.0
             force = force + h.m * (w * w * (xs[:, :2] - p) + 2 * z * w * (xs[:, 2:] - v))
-            t = h.box_lsq(h.units(p), force)
+            t = h.box_lsq(p, force)
         else:
-            t = h.box_lsq(h.units(p), h.m * (h.pd_law(12.0, 0.8)(p, v, pt) - h.g))
+            t = h.box_lsq(p, h.m * (h.pd_law(12.0, 0.8)(p, v, pt) - h.g))
         ten[k] = t
         p, v = h.walls(*h.rk4(p, v, t))
         err[k] = np.linalg.norm(pt - p, axis=1)
@@ -102,7 +102,7 @@ def straight_line(p0, pt, duration=0.4):
     s = np.clip(np.arange(N + 1) * h.dt / duration, 0.0, 1.0)
     pos = p0[None] + (pt - p0)[None] * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)[:, None, None]
     vel = np.gradient(pos, h.dt, axis=0)
-    hold = h.box_lsq(h.units(pt), -h.m * h.g[None].repeat(len(pt), 0))
+    hold = h.box_lsq(pt, -h.m * h.g[None].repeat(len(pt), 0))
     return np.concatenate([pos, vel], 2), np.repeat(hold[None], N, 0)
 
 

@@ -3,7 +3,8 @@
 
 A numpy prototype on cspr's physics (scripts/cspr_env.py with configs/residual-pd.toml: RK4 at
 5 ms, walls, Table 1's robot) with cspr's controller structure (a desired acceleration, the force
-m (a_d - g), the exact box-constrained least-squares tensions in [0, 20] N) and its own 200
+m (a_d - g), the exact box-constrained least-squares tensions in [0, 20] N: cspr_env's copy of
+src/env/control.rs) and its own 200
 random start/target pairs over 10-s episodes (cspr's evaluation set is not reproduced here; only ratios to the PD on the
 same pairs are meaningful). Compared with the tuned PD (omega_n 12, zeta 0.8): a gain schedule
 (omega from w_far far away to w_near close in), a square-root braking law (the desired speed
@@ -16,7 +17,7 @@ import pathlib
 
 import numpy as np
 
-from cspr_env import Params, apply_walls, cable_units, load_config, rk4_step
+from cspr_env import Params, apply_walls, box_lsq_tensions, cable_units, load_config, rk4_step
 
 # The robot, step and walls of configs/residual-pd.toml (Table 1, RK4 at 5 ms, tensions in [0, 20] N),
 # stepped by cspr_env's physics (the numpy copy that sb3-peer.py --parity-check holds to cspr).
@@ -31,30 +32,10 @@ def units(p):
     return np.stack([np.stack([e1x, e1y], 1), np.stack([e2x, e2y], 1)], 1)
 
 
-def residual(E, t, f):
-    return np.sum((t[:, 0:1] * E[:, 0] + t[:, 1:2] * E[:, 1] - f) ** 2, axis=1)
-
-
-def edge(e_fixed, t_fixed, e_free, f):
-    n2 = np.sum(e_free ** 2, 1); r = f - e_fixed * t_fixed[:, None]
-    return np.where(n2 > 0, np.clip(np.sum(e_free * r, 1) / np.where(n2 > 0, n2, 1), 0, t_hi), 0.0)
-
-
-def box_lsq(E, f):
-    """min |t1 e1 + t2 e2 - f|^2 over 0 <= t <= t_hi: the interior solve, else the best edge."""
-    e1, e2 = E[:, 0], E[:, 1]
-    det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
-    ok = np.abs(det) > 1e-12 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-    dd = np.where(ok, det, 1)
-    t = np.stack([(f[:, 0] * e2[:, 1] - e2[:, 0] * f[:, 1]) / dd, (e1[:, 0] * f[:, 1] - f[:, 0] * e1[:, 1]) / dd], 1)
-    inside = ok & np.all((t >= 0) & (t <= t_hi), 1)
-    best_r = np.where(inside, residual(E, t, f), np.inf); best = np.where(inside[:, None], t, 0.0)
-    z = np.zeros(len(f)); h = np.full(len(f), t_hi)
-    for c in [np.stack([z, edge(e1, z, e2, f)], 1), np.stack([h, edge(e1, h, e2, f)], 1),
-              np.stack([edge(e2, z, e1, f), z], 1), np.stack([edge(e2, h, e1, f), h], 1)]:
-        r = residual(E, c, f); better = r < best_r
-        best = np.where(better[:, None], c, best); best_r = np.where(better, r, best_r)
-    return best
+def box_lsq(p, f):
+    """cspr's allocation (cspr_env.box_lsq_tensions) at positions p (n, 2) for forces f (n, 2): (n, 2)."""
+    t0, t1 = box_lsq_tensions(p[:, 0], p[:, 1], f[:, 0], f[:, 1], P)
+    return np.stack([t0, t1], 1)
 
 
 def rk4(p, v, t):
@@ -78,7 +59,7 @@ def mean_error_mm(ctrl, n=200, seed=1, steps=2000):
     p, pd = pairs(n, seed)
     v = np.zeros_like(p); total = 0.0
     for _ in range(steps):
-        t = box_lsq(units(p), m * (ctrl(p, v, pd) - g))
+        t = box_lsq(p, m * (ctrl(p, v, pd) - g))
         p, v = walls(*rk4(p, v, t)); total += np.linalg.norm(pd - p, axis=1).mean()
     return 1e3 * total / steps
 

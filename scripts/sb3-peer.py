@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""Stable-Baselines3 SAC on exactly cspr's environment, evaluated on cspr's evaluation set.
+"""Stable-Baselines3 SAC on exactly cspr's environment, scored by `cspr eval` itself.
 
 A peer harness: it trains SB3's SAC (PyTorch, CPU, one thread by default) on the environment a cspr
-config (`configs/paper-*.toml`) describes, re-implemented here in numpy f64 operation for
-operation after cspr's CPU reference (src/env/dynamics.rs, action.rs, cpu.rs, rng.rs), and
-evaluates the trained deterministic policy the way `cspr eval` does (src/eval.rs), on the same
-100 start/target pairs, so that a cspr run and an SB3 run with the same config and seed can be
-compared run for run.
+config (`configs/paper-*.toml`) describes, stepped by scripts/cspr_env.py (cspr's CPU reference,
+src/env/dynamics.rs, action.rs, cpu.rs, rng.rs, in numpy f64 operation for operation), exports the
+trained actor as a cspr policy (`policy.safetensors`: the tensor names and metadata of
+src/sac/export.rs and src/policy.rs) and has `cspr eval --policy` score it on cspr's evaluation
+pairs, so that a cspr run and an SB3 run with the same config and seed are compared run for run by
+the same evaluator. The config is the one cspr resolves (`cspr config --print`); the binary is
+$CSPR_BIN, else target/release/cspr.
 
 Usage
     python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --seed 1 --steps 200000 \
@@ -14,25 +16,26 @@ Usage
     python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --eval-only runs/sb3/free-r1-seed-1/model.zip \
         --out runs/sb3/free-r1-seed-1/eval-again
     python3 scripts/sb3-peer.py --config configs/paper-free-r1.toml --parity-check /tmp/cspr-run/cspr --out /tmp/parity
-    python3 scripts/sb3-peer.py --config RUN/config.toml --eval-cspr-policy RUN/policy.safetensors --out /tmp/x
 Requirements: scripts/sb3-peer-requirements.txt (stable-baselines3, torch, gymnasium, numpy).
 --set KEY=VALUE overrides a config field as `cspr --set` does (the value is parsed as TOML).
 
 Outputs (in --out)
-    config.toml         the config as resolved (defaults, overrides, --seed, --steps)
-    run.json            {"group": "sb3-" + the config's name, "seed"}: `cspr report` draws SB3's runs
-                        beside cspr's (configs/report/sb3.toml)
+    config.toml         the config as cspr resolves it (`cspr config --print` with the overrides, --seed, --steps)
+    run.json            {"group": "sb3-" + the config's name, "seed", "provenance"}: `cspr report` draws SB3's
+                        runs beside cspr's (configs/report/sb3.toml)
     metrics.csv         one row per train.log_interval env steps, cspr's metrics.csv columns where SB3 has them
                         (env_steps, updates, wall_s, reward_mean = mean reward per env step over the
-                        interval, episode_return, train_error, losses, alpha, last evaluation)
+                        interval, episode_return, train_error, losses, alpha, last evaluation); the last row
+                        (total steps) is written after the final evaluation and carries it, as cspr's does
+                        (runs made before 2026-12-22 repeat the previous evaluation there)
     episodes.csv        one row per finished training episode: env_steps at its end, length, return,
                         reward_mean (return / length), mean training error, terminated, start, target
     evals.csv           the evaluations every train.eval_interval env steps and at the end
     model.zip           the SB3 model (SAC.save)
-    eval.json           the final evaluation: cspr's eval.json fields ("all", "holdable") plus a
-                        "summary_mm" block (final error mean/median, mean error, in mm; success) and timings
-    eval_steps.csv      mean distance to the target over the 100 episodes at every step (step,time,mean_error in m)
-    eval_episodes.csv   per pair: start, target, holdable, final error, mean error, terminated
+    policy.safetensors  the trained actor in cspr's policy format (`cspr eval --policy`, `cspr rollout --policy`)
+    eval.json           `cspr eval --policy policy.safetensors --backend cpu --out` of the final actor, plus the
+                        peer's counts and timings (env_steps, updates, wall_s, versions)
+    eval_steps.csv, eval_episodes.csv   written by that `cspr eval` (mean error at every step; one row per pair)
 
 What is the same as cspr (checked: see --parity-check)
   * Physics: cspr's f64 functions, same operation order: e_i = (a_i - p)/|a_i - p| (zero below 1e-9 m),
@@ -52,11 +55,9 @@ What is the same as cspr (checked: see --parity-check)
     else task.episode_steps) is a truncation: SB3 gets truncated=True and, through its
     TimeLimit.truncated info and handle_timeout_termination, bootstraps from the real last observation.
   * Rewards are float32 in the replay buffer in both.
-  * Evaluation: eval.episodes pairs drawn with eval.seed (cspr's EvalSet::from_config, checked against
-    `cspr eval --pairs`), full task.episode_steps episodes, deterministic policy tanh(mean), errors as
-    float32 like cspr's StepOutput; final error = mean distance over the last ceil(final_fraction *
-    steps) steps; success = final error < success_threshold; an episode that terminates early keeps its
-    error at the terminal value; the "holdable" subset as cspr's (static tensions in [0, (1-hold_margin) t_hi]).
+  * Evaluation: `cspr eval --policy` of the exported actor (SB3's deterministic action tanh(mu) is cspr's
+    tanh(mean): the same layers, [out, in] weights), on the CPU reference backend, periodically every
+    train.eval_interval env steps and at the end: cspr's own metrics, no copy of them here.
   * SAC hyperparameters from [sac]/[train]: lr (per network: actor, critics, log-alpha), Adam betas/eps,
     batch_size, buffer_size, tau, gamma, learning_starts (uniform random actions before it), one
     gradient step per env step (train_freq=1, gradient_steps=1; num_envs and updates_per_iter must be 1),
@@ -90,7 +91,7 @@ What differs (cannot be expressed in SB3, or not worth it)
     generic_kernels, train.threads (use --threads), backend/device, checkpoints (only model.zip at the end).
   * The env's gymnasium `reset(seed=...)` argument is ignored: the pair sequence is fixed by train.seed.
 
-Checks (--parity-check CSPR, --eval-cspr-policy; results on paper-free-r1 and paper-r3, cspr release binary)
+Checks (--parity-check CSPR; results on paper-free-r1 and paper-r3, cspr release binary)
   * `cspr rollout --backend cpu --actions` (400 steps each: random and smooth actions, RK4 and Euler, r1/r2/r3
     with k_rate and k_distance, the relative observation, free fall to termination, walls, one cable):
     every row identical to ours as cspr prints it (positions etc. from its f32 observation, 9 decimals).
@@ -99,14 +100,10 @@ Checks (--parity-check CSPR, --eval-cspr-policy; results on paper-free-r1 and pa
     14 terminations and the auto-resets, and the final f64 state bitwise equal (deviation 0).
   * `cspr eval --controller pd` on its seeded set and on our pairs (--pairs): identical reports, so the
     100 evaluation pairs are cspr's.
-  * A cspr policy.safetensors evaluated by `cspr eval` and by this evaluator (numpy f32 MLP): for a
-    smooth (PD-like) policy the metrics agree to ~1e-8 relative and the per-step curve to the printing
-    resolution; for a chattering trained policy to ~0.1-0.4 % (f32 summation-order noise in the
-    actions, amplified by the closed loop from step 5 on).
 
 Timing: torch.set_num_threads(--threads, default 1); OMP/MKL/OpenBLAS threads are set to the same
 count before torch is imported. The numpy env step costs about 0.2 ms (about 40 s per 200k steps,
-some 2 % of a run); a full evaluation about 2.5 s.
+some 2 % of a run); an evaluation is one `cspr eval` call.
 """
 import argparse
 import json
@@ -132,9 +129,14 @@ _early_threads()
 
 import numpy as np  # noqa: E402
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # python < 3.11
+    import tomli as tomllib
+
 from cspr_env import (  # noqa: E402  (cspr's config, RNG and physics)
-    load_config, toml_dump, eval_pairs, sample_pair, Params, holdable, Batch,
-    tensions_from_actions, advance)
+    load_config, resolved_config_text, cspr_bin, eval_pairs, sample_pair, Params, Batch,
+    tensions_from_actions, advance, read_safetensors)
 
 
 def check_supported(cfg, training):
@@ -213,183 +215,108 @@ def make_gym_env(cfg, seed):
 
 
 # --------------------------------------------------------------------------------------------
-# Evaluation (src/eval.rs): the fixed pairs, full episodes, cspr's metrics.
+# The trained actor as a cspr policy, scored by `cspr eval --policy`.
 # --------------------------------------------------------------------------------------------
 
 
-def seqsum(xs):
-    """Left-to-right f64 sum (Rust's Iterator::sum), not numpy's pairwise one."""
-    s = 0.0
-    for x in xs:
-        s += x
+def rust_f64(x):
+    """A float as Rust's `{:?}` writes it (cspr's metadata values): shortest digits, exponent
+    without '+' or leading zeros."""
+    s = repr(float(x))
+    if "e" in s:
+        m, ex = s.split("e")
+        return f"{m}e{int(ex)}"
     return s
 
 
-def evaluate(cfg, act_fn, starts, targets, steps=None):
-    """act_fn(obs float32 [n, 8]) -> actions float32 [n, 2] (deterministic).
-    Returns (report dict in cspr's eval.json layout, per-step mean error list, per-episode dict)."""
-    P = Params(cfg)
-    n = len(starts)
-    full_steps = P.episode_steps
-    steps = int(steps or full_steps)
-    P.episode_steps = steps  # an evaluation episode is task.episode_steps long (shortened only on request)
-    final_from = steps - min(max(int(math.ceil(steps * cfg["eval"]["final_fraction"])), 1), steps)
-    thr = float(cfg["eval"]["success_threshold"])
-    limit_tol = 1e-4 * P.t_hi
-    hold = [holdable(t[0], t[1], P, float(cfg["eval"]["hold_margin"])) for t in targets]
-    s = Batch(n)
-    for i in range(n):
-        s.place(i, starts[i], targets[i], P)
-    obs = s.observation(P)
-    sum_error = np.zeros(n)
-    sum_final = np.zeros(n)
-    sum_final_sq = np.zeros(n)
-    last_above = np.full(n, -1, dtype=np.int64)
-    peak = np.zeros(n)
-    at_limit = np.zeros(n, dtype=np.int64)
-    last_t = None
-    sum_change = np.zeros(n)
-    changes = np.zeros(n, dtype=np.int64)
-    ended = np.zeros(n, dtype=bool)
-    ended_err = np.zeros(n)
-    per_step = []
-    for k in range(steps):
-        actions = act_fn(obs)
-        t0, t1, _ = tensions_from_actions(actions, P)
-        _, err, term, _ = advance(s, t0, t1, P)
-        err32 = err.astype(np.float32).astype(np.float64)
-        live = ~ended
-        e = np.where(ended, ended_err, err32)
-        newly = live & term
-        ended_err = np.where(newly, e, ended_err)
-        ended = ended | newly
-        per_step.append(seqsum(e.tolist()) / n)
-        sum_error += e
-        if k >= final_from:
-            sum_final += e
-            sum_final_sq += e * e
-        last_above = np.where(e >= thr, k, last_above)
-        f0 = t0.astype(np.float32).astype(np.float64)
-        f1 = t1.astype(np.float32).astype(np.float64)
-        peak = np.where(live, np.maximum(peak, np.maximum(f0, f1)), peak)
-        if last_t is not None:
-            has = live & last_t[2]
-            sum_change = np.where(has, sum_change + (np.abs(f0 - last_t[0]) + np.abs(f1 - last_t[1])), sum_change)
-            changes = np.where(has, changes + 2, changes)
-            last_t = (np.where(live, f0, last_t[0]), np.where(live, f1, last_t[1]), last_t[2] | live)
-        else:
-            last_t = (f0, f1, live.copy())
-        at = lambda t: (t <= limit_tol) | (t >= P.t_hi - limit_tol)  # noqa: E731
-        at_limit = np.where(live & (at(f0) | at(f1)), at_limit + 1, at_limit)
-        # cspr auto-resets a terminated env and ignores it afterwards; here it is put back at its
-        # start (its later steps are ignored all the same), which keeps its state finite.
-        for i in np.nonzero(term | (s.step >= P.episode_steps))[0]:
-            s.place(i, starts[i], targets[i], P)
-        obs = s.observation(P)
-    final_n = float(steps - final_from)
-    final_errors = (sum_final / final_n).tolist()
-    spreads = [math.sqrt(max(sq / final_n - m * m, 0.0)) for sq, m in zip(sum_final_sq.tolist(), final_errors)]
-
-    def summarize(idx):
-        if not idx:
-            return {"episodes": 0, "mean_error": 0.0, "final_error": 0.0, "final_error_median": 0.0,
-                    "success_rate": 0.0, "settle_time_s": None, "settled_fraction": 0.0, "peak_tension": 0.0,
-                    "at_limit_fraction": 0.0, "final_spread": 0.0, "tension_change": 0.0,
-                    "terminated_fraction": 0.0}
-        m = float(len(idx))
-        finals = sorted(final_errors[i] for i in idx)
-        L = len(finals)
-        median = finals[L // 2] if L % 2 == 1 else 0.5 * (finals[L // 2 - 1] + finals[L // 2])
-        settle = []
-        for i in idx:
-            la = int(last_above[i])
-            if la < 0:
-                settle.append(0.0)
-            elif la + 1 < steps:
-                settle.append((la + 1) * P.dt)
-        return {
-            "episodes": len(idx),
-            "mean_error": seqsum(float(sum_error[i]) / steps for i in idx) / m,
-            "final_error": seqsum(finals) / m,
-            "final_error_median": median,
-            "success_rate": sum(1 for e in finals if e < thr) / m,
-            "settle_time_s": (seqsum(settle) / len(settle)) if settle else None,
-            "settled_fraction": len(settle) / m,
-            "peak_tension": max([0.0] + [float(peak[i]) for i in idx]),
-            "at_limit_fraction": float(sum(int(at_limit[i]) for i in idx)) / (m * steps),
-            "final_spread": seqsum(spreads[i] for i in idx) / m,
-            "tension_change": seqsum(float(sum_change[i]) for i in idx) / max(sum(int(changes[i]) for i in idx), 1),
-            "terminated_fraction": sum(1 for i in idx if ended[i]) / m,
-        }
-
-    report = {
-        "driver": "sb3-sac",
-        "backend": "sb3-peer numpy f64 (cspr cpu reference semantics)",
-        "steps": steps,
-        "dt": P.dt,
-        "success_threshold": thr,
-        "final_fraction": cfg["eval"]["final_fraction"],
-        "all": summarize(list(range(n))),
-        "holdable": summarize([i for i in range(n) if hold[i]]),
-        "unholdable_count": sum(1 for h in hold if not h),
+def policy_metadata(cfg, cfg_text):
+    """src/policy.rs `metadata(cfg)` for the resolved config (`cspr config --print`'s TOML and its
+    parse) plus src/sac/export.rs's reserved `cspr.*` keys: what cspr writes beside an actor."""
+    r, t, s, c = cfg["robot"], cfg["task"], cfg["sac"], cfg["control"]
+    arr = lambda v: f"[{rust_f64(v[0])}, {rust_f64(v[1])}]"  # noqa: E731
+    box = t["free_box"] if t["workspace"] == "free" else t["walls"]
+    t_hi = 2.0 * float(r["t_max"]) if r["tension_mapping"] == "paper" else float(r["t_max"])
+    wn, z = float(c["omega_n"]), float(c["zeta"])
+    return {
+        "format": "cspr-policy-v2", "robot": "planar_point_mass_2_cables",
+        "obs_dim": "8", "act_dim": "2",
+        "observation": t["observation"], "obs_error_scale": rust_f64(t["obs_error_scale"]),
+        "action": t["action"], "tension_mapping": r["tension_mapping"],
+        "t_max": rust_f64(r["t_max"]), "t_hi": rust_f64(t_hi),
+        "residual_scale": rust_f64(t["residual_scale"]), "residual_fade": rust_f64(t["residual_fade"]),
+        "residual_fade_speed": rust_f64(t["residual_fade_speed"]),
+        "pd_kp": rust_f64(wn * wn), "pd_kd": rust_f64(2.0 * z * wn),
+        "anchor1": arr(r["anchor1"]), "anchor2": arr(r["anchor2"]), "mass": rust_f64(r["mass"]),
+        "gravity": arr(r["gravity"]), "dt": rust_f64(t["dt"]), "integrator": t["integrator"],
+        "workspace": t["workspace"], "workspace_box": f"[{arr(box['x'])}, {arr(box['y'])}]",
+        "episode_steps": str(int(t["episode_steps"])), "activation": s["activation"],
+        "actor_hidden": "[" + ", ".join(str(int(h)) for h in s["actor_hidden"]) + "]",
+        "log_std_bounds": f"[{rust_f64(s['log_std_min'])}, {rust_f64(s['log_std_max'])}]",
+        "config": cfg_text,
+        "cspr.format": "cspr-sac-actor-v1", "cspr.actor.activation": s["activation"],
+        "cspr.actor.log_std_min": rust_f64(s["log_std_min"]), "cspr.actor.log_std_max": rust_f64(s["log_std_max"]),
     }
-    if steps != full_steps:
-        report["shortened_from_steps"] = full_steps
-    episodes = {"final_error": final_errors, "mean_error": (sum_error / steps).tolist(),
-                "terminated": ended.tolist(), "holdable": hold}
-    return report, per_step, episodes
 
 
-def write_eval_outputs(out, report, per_step, episodes, starts, targets, extra):
-    os.makedirs(out, exist_ok=True)
-    a = report["all"]
-    report = dict(report)
-    report["summary_mm"] = {
-        "final_error_mean_mm": a["final_error"] * 1e3,
-        "final_error_median_mm": a["final_error_median"] * 1e3,
-        "mean_error_mm": a["mean_error"] * 1e3,
-        "success_fraction": a["success_rate"],
-        "holdable_final_error_mean_mm": report["holdable"]["final_error"] * 1e3,
-        "holdable_success_fraction": report["holdable"]["success_rate"],
-        "terminated_fraction": a["terminated_fraction"],
-    }
-    report.update(extra)
-    with open(os.path.join(out, "eval.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    dt = report["dt"]
-    with open(os.path.join(out, "eval_steps.csv"), "w") as f:
-        f.write("step,time,mean_error\n")
-        for k, e in enumerate(per_step):
-            f.write(f"{k + 1},{(k + 1) * dt:.6f},{e:.9f}\n")
-    with open(os.path.join(out, "eval_episodes.csv"), "w") as f:
-        f.write("pair,start_x,start_y,target_x,target_y,holdable,final_error,mean_error,terminated\n")
-        for i, (st, tg) in enumerate(zip(starts, targets)):
-            f.write(f"{i},{st[0]!r},{st[1]!r},{tg[0]!r},{tg[1]!r},{int(episodes['holdable'][i])},"
-                    f"{episodes['final_error'][i]:.9f},{episodes['mean_error'][i]:.9f},{int(episodes['terminated'][i])}\n")
+def write_policy(path, tensors, metadata):
+    """A safetensors file as cspr writes it (src/io/tensorfile.rs canonical_header): f32 tensors in
+    name order, the JSON header with sorted keys, padded with spaces to a multiple of 8 bytes."""
+    header, blobs, off = {"__metadata__": dict(sorted(metadata.items()))}, [], 0
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name], dtype="<f4")
+        b = a.tobytes()
+        header[name] = {"data_offsets": [off, off + len(b)], "dtype": "F32", "shape": list(a.shape)}
+        blobs.append(b)
+        off += len(b)
+    text = json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(len(text).to_bytes(8, "little") + text + b"".join(blobs))
+    os.replace(tmp, path)
 
 
-def format_report(r):
-    a, h = r["all"], r["holdable"]
-    return (f"{r['driver']} on {a['episodes']} pairs ({r['steps']} steps):\n"
-            f"  mean error over the episode  {a['mean_error'] * 1e3:8.3f} mm\n"
-            f"  final error mean (median)    {a['final_error'] * 1e3:8.3f} mm ({a['final_error_median'] * 1e3:.3f})\n"
-            f"  success (< {r['success_threshold'] * 1e3:.0f} mm)            {a['success_rate'] * 100:7.1f} %\n"
-            f"  holdable targets: {h['episodes']} (final {h['final_error'] * 1e3:.3f} mm, success "
-            f"{h['success_rate'] * 100:.1f} %); not holdable: {r['unholdable_count']}\n"
-            f"  terminated early: {a['terminated_fraction'] * 100:.1f} % of episodes\n")
-
-
-def sb3_act_fn(model):
+def sb3_actor_tensors(model):
+    """SB3's SAC actor (latent_pi: Linear/activation pairs, then mu and log_std) under cspr's names
+    (src/sac/export.rs): actor.fc{i}.*, actor.mean.*, actor.log_std.*; PyTorch's [out, in] weights are
+    cspr's layout already."""
     import torch as th
 
     actor = model.actor
+    out = {}
+    linears = [m for m in actor.latent_pi if isinstance(m, th.nn.Linear)]
+    for i, m in enumerate(linears):
+        out[f"actor.fc{i}.weight"] = m.weight.detach().cpu().numpy()
+        out[f"actor.fc{i}.bias"] = m.bias.detach().cpu().numpy()
+    for name, m in (("mean", actor.mu), ("log_std", actor.log_std)):
+        out[f"actor.{name}.weight"] = m.weight.detach().cpu().numpy()
+        out[f"actor.{name}.bias"] = m.bias.detach().cpu().numpy()
+    return out
 
-    def act(obs):
-        with th.no_grad():
-            a = actor(th.as_tensor(obs, dtype=th.float32, device=model.device), deterministic=True)
-        return a.cpu().numpy().astype(np.float32)
 
-    return act
+def export_policy(model, cfg, cfg_text, path):
+    write_policy(path, sb3_actor_tensors(model), policy_metadata(cfg, cfg_text))
+
+
+def cspr_eval(policy, eval_steps=None, out=None):
+    """`cspr eval --policy POLICY --backend cpu --json [--out OUT]`: cspr's report (eval.json's layout).
+    The pairs, episodes and metrics are the config's in the policy (eval.episodes pairs of eval.seed)."""
+    cmd = [cspr_bin(), "eval", "--policy", str(policy), "--backend", "cpu", "--json"]
+    if eval_steps:
+        cmd += ["--set", f"task.episode_steps={int(eval_steps)}"]
+    if out:
+        cmd += ["--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"sb3-peer: {' '.join(cmd)}: exit {r.returncode}: {r.stderr.strip()}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def format_report(r):
+    a = r["all"]
+    return (f"final error {a['final_error'] * 1e3:.2f} mm (median {a['final_error_median'] * 1e3:.2f}), "
+            f"mean error {a['mean_error'] * 1e3:.2f} mm, success {a['success_rate'] * 100:.0f}%, "
+            f"{a['terminated_fraction'] * 100:.0f}% of episodes left the workspace")
 
 
 # --------------------------------------------------------------------------------------------
@@ -487,10 +414,39 @@ def fmt(v):
     return str(v)
 
 
-def run_info(config_path, seed):
-    """run.json as cspr writes it, so that `cspr report` groups SB3's runs apart from cspr's:
-    group "sb3-" + the config's name."""
-    return {"group": "sb3-" + os.path.splitext(os.path.basename(config_path))[0], "seed": seed}
+def utc_now():
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def run_info(config_path, seed, cfg, threads, started, ended=None, done=None):
+    """run.json as cspr writes it (COORD.md's contract), so that `cspr report` groups SB3's runs apart
+    from cspr's (group "sb3-" + the config's name) and says what made them. cspr_version is the
+    binary that resolved the config and scores the policy; the learner is SB3's (PyTorch, f32)."""
+    ver = subprocess.run([cspr_bin(), "--version"], capture_output=True, text=True).stdout.strip() or None
+    planned = int(cfg["train"]["total_env_steps"])
+    return {
+        "group": "sb3-" + os.path.splitext(os.path.basename(config_path))[0], "seed": seed,
+        "provenance": {
+            "source": "recorded", "cspr_version": ver, "git_commit": None, "git_dirty": None,
+            "cpu_model": cpu_model(), "cpu_features": None,
+            "matmul_requested": cfg["sac"]["matmul"], "matmul_ran": "f32", "threads": threads,
+            "env_backend": "cpu", "adapter": None, "learner_device": "cpu",
+            "command_line": [sys.executable] + sys.argv, "started_utc": started, "ended_utc": ended,
+            "planned_env_steps": planned, "done_env_steps": done,
+            "stopped_by": "steps" if done is not None and done >= planned else None,
+        },
+    }
 
 
 def train(args, cfg):
@@ -505,14 +461,15 @@ def train(args, cfg):
     out = args.out
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "config.toml"), "w") as f:
-        f.write("# resolved by scripts/sb3-peer.py\n" + toml_dump(cfg))
+        f.write(args.config_text)
     seed = int(cfg["train"]["seed"])
+    started = utc_now()
     with open(os.path.join(out, "run.json"), "w") as f:
-        json.dump(run_info(args.config, seed), f)
+        json.dump(run_info(args.config, seed, cfg, args.threads, started), f, indent=2)
+    policy = os.path.join(out, "policy.safetensors")
     total = int(cfg["train"]["total_env_steps"])
     env = make_gym_env(cfg, seed)
     model = build_model(cfg, env, seed, "cpu")
-    starts, targets = eval_pairs(cfg)
     tr = cfg["train"]
     log_interval = int(tr["log_interval"]) or total
     eval_interval = int(args.eval_interval if args.eval_interval is not None else tr["eval_interval"])
@@ -538,6 +495,7 @@ def train(args, cfg):
             self.vf.write("env_steps,updates,wall_s,mean_error,final_error,final_error_median,success,"
                           "holdable_final_error,holdable_success,terminated_fraction,eval_s\n")
             self.first = None
+            self.final_row = None
 
         def _on_step(self):
             info = self.locals["infos"][0]
@@ -583,9 +541,12 @@ def train(args, cfg):
 
         def flush(self):
             # Called after the update of the step that queued them (as cspr logs after `iterate`).
+            # The row of the last step waits for the final evaluation, which it carries (as cspr's).
             for item in self.pending:
                 if item[0] == "eval":
                     self.run_eval(item[1])
+                elif item[1] >= total:
+                    self.final_row = item
                 else:
                     self.write_row(item[1], item[2])
             self.pending = []
@@ -593,7 +554,8 @@ def train(args, cfg):
         def run_eval(self, n):
             t = time.perf_counter()
             c = time.process_time()
-            rep, _, _ = evaluate(cfg, sb3_act_fn(self.model), starts, targets, args.eval_steps)
+            export_policy(self.model, cfg, args.config_text, policy)
+            rep = cspr_eval(policy, args.eval_steps)
             dt = time.perf_counter() - t
             self.eval_time += dt
             self.eval_cpu += time.process_time() - c
@@ -603,8 +565,7 @@ def train(args, cfg):
                                                     a["final_error"], a["final_error_median"], a["success_rate"],
                                                     h["final_error"], h["success_rate"], a["terminated_fraction"], dt]) + "\n")
             self.vf.flush()
-            print(f"[sb3-peer] eval at {n}: final error {a['final_error'] * 1e3:.2f} mm "
-                  f"(median {a['final_error_median'] * 1e3:.2f}), success {a['success_rate'] * 100:.0f}%", flush=True)
+            print(f"[sb3-peer] eval at {n}: {format_report(rep)}", flush=True)
 
         def write_row(self, n, iv):
             wall = time.perf_counter() - self.t0
@@ -643,23 +604,27 @@ def train(args, cfg):
     if cb.first is not None and (tuple(cb.first[0]), tuple(cb.first[1])) != (tuple(exp0[0]), tuple(exp0[1])):
         print("[sb3-peer] warning: the first training episode is not cspr's episode 0 of this seed", file=sys.stderr)
     t = time.perf_counter()
-    rep, per_step, eps = evaluate(cfg, sb3_act_fn(model), starts, targets, args.eval_steps)
+    export_policy(model, cfg, args.config_text, policy)
+    rep = cspr_eval(policy, args.eval_steps, out)
     ev_wall = time.perf_counter() - t
+    cb.eval_time += ev_wall
     cb.last_eval = (rep["all"]["mean_error"], rep["all"]["final_error"], rep["all"]["success_rate"],
                     rep["holdable"]["final_error"], rep["holdable"]["success_rate"])
     cb.vf.write(",".join(fmt(v) for v in [total, model._n_updates, time.perf_counter() - cb.t0, rep["all"]["mean_error"],
                                           rep["all"]["final_error"], rep["all"]["final_error_median"],
                                           rep["all"]["success_rate"], rep["holdable"]["final_error"],
                                           rep["holdable"]["success_rate"], rep["all"]["terminated_fraction"], ev_wall]) + "\n")
+    if cb.final_row is not None:
+        cb.write_row(cb.final_row[1], cb.final_row[2])
     for fh in (cb.mf, cb.ef, cb.vf):
         fh.close()
     import stable_baselines3
     updates = int(model._n_updates)
-    update_wall = train_wall - cb.eval_time
+    update_wall = train_wall - (cb.eval_time - ev_wall)
     extra = {
         "env_steps": total, "updates": updates, "seed": seed,
         "train_wall_s": train_wall, "train_wall_without_evals_s": update_wall,
-        "periodic_eval_s": cb.eval_time, "final_eval_wall_s": ev_wall, "wall_s": train_wall + ev_wall,
+        "periodic_eval_s": cb.eval_time - ev_wall, "final_eval_wall_s": ev_wall, "wall_s": train_wall + ev_wall,
         "updates_per_s": updates / update_wall if update_wall > 0 else None,
         "train_cpu_s": train_cpu, "periodic_eval_cpu_s": cb.eval_cpu,
         "updates_per_cpu_s": updates / (train_cpu - cb.eval_cpu) if train_cpu > cb.eval_cpu else None,
@@ -668,8 +633,12 @@ def train(args, cfg):
                      "numpy": np.__version__, "python": sys.version.split()[0]},
         "config": os.path.abspath(args.config),
     }
-    write_eval_outputs(out, rep, per_step, eps, starts, targets, extra)
-    print(format_report(rep), end="")
+    rep.update(extra)  # cspr's report, plus the peer's counts and timings (`cspr report` reads them)
+    with open(os.path.join(out, "eval.json"), "w") as f:
+        json.dump(rep, f, indent=2)
+    with open(os.path.join(out, "run.json"), "w") as f:
+        json.dump(run_info(args.config, seed, cfg, args.threads, started, utc_now(), total), f, indent=2)
+    print(f"[sb3-peer] final: {format_report(rep)}")
     upc = extra["updates_per_cpu_s"]
     print(f"[sb3-peer] {total} env steps, {updates} updates in {train_wall:.1f} s wall, {train_cpu:.1f} s CPU "
           f"({extra['updates_per_s']:.1f} updates/s wall, {upc if upc is None else round(upc, 1)} per CPU second, "
@@ -677,72 +646,22 @@ def train(args, cfg):
 
 
 def eval_only(args, cfg):
+    """A saved SB3 model (model.zip) exported as a cspr policy into --out and scored by `cspr eval`."""
     import torch as th
     from stable_baselines3 import SAC
 
     th.set_num_threads(args.threads)
     model = SAC.load(args.eval_only, device="cpu")
-    starts, targets = eval_pairs(cfg)
-    t = time.perf_counter()
-    rep, per_step, eps = evaluate(cfg, sb3_act_fn(model), starts, targets, args.eval_steps)
-    ev = time.perf_counter() - t
-    write_eval_outputs(args.out, rep, per_step, eps, starts, targets,
-                       {"model": os.path.abspath(args.eval_only), "final_eval_wall_s": ev,
-                        "config": os.path.abspath(args.config)})
-    print(format_report(rep), end="")
-    print(f"[sb3-peer] evaluation {ev:.1f} s; wrote {args.out}")
+    os.makedirs(args.out, exist_ok=True)
+    policy = os.path.join(args.out, "policy.safetensors")
+    export_policy(model, cfg, args.config_text, policy)
+    rep = cspr_eval(policy, args.eval_steps, args.out)
+    print(f"[sb3-peer] {args.eval_only}: {format_report(rep)}; wrote {args.out}")
 
 
 # --------------------------------------------------------------------------------------------
 # Cross-checks against cspr itself.
 # --------------------------------------------------------------------------------------------
-
-
-SAFETENSORS_DTYPES = {"F32": "<f4", "F64": "<f8", "U32": "<u4", "U64": "<u8", "U8": "u1"}
-
-
-def read_safetensors(path):
-    """The tensors of a safetensors file (cspr's policies, checkpoints) and its metadata."""
-    with open(path, "rb") as f:
-        n = int.from_bytes(f.read(8), "little")
-        header = json.loads(f.read(n))
-        data = f.read()
-    out = {}
-    for k, v in header.items():
-        if k == "__metadata__":
-            continue
-        a, b = v["data_offsets"]
-        out[k] = np.frombuffer(data[a:b], dtype=SAFETENSORS_DTYPES[v["dtype"]]).reshape(v["shape"])
-    return out, header.get("__metadata__", {})
-
-
-def cspr_policy_mean_fn(path):
-    """A cspr policy.safetensors (src/sac/export.rs) as a float32 numpy MLP: the pre-tanh mean."""
-    w, meta = read_safetensors(path)
-    for k, a in w.items():
-        assert a.dtype == np.float32, (k, a.dtype)
-    act = meta.get("cspr.actor.activation", "relu")
-    f = (lambda x: np.maximum(x, 0)) if act == "relu" else np.tanh
-    layers = []
-    i = 0
-    while f"actor.fc{i}.weight" in w:
-        layers.append((w[f"actor.fc{i}.weight"], w[f"actor.fc{i}.bias"]))
-        i += 1
-    wm, bm = w["actor.mean.weight"], w["actor.mean.bias"]
-
-    def fn(obs):
-        h = obs.astype(np.float32)
-        for W, b in layers:
-            h = f(h @ W.T + b).astype(np.float32)
-        return (h @ wm.T + bm).astype(np.float32)
-
-    return fn
-
-
-def cspr_policy_act_fn(path):
-    """A cspr policy.safetensors as its deterministic action: tanh(mean)."""
-    mean = cspr_policy_mean_fn(path)
-    return lambda obs: np.tanh(mean(obs)).astype(np.float32)
 
 
 def parity_check(args, cfg):
@@ -927,16 +846,6 @@ def train_stream_check(args, cspr, out, seed=7, steps=600, episode_steps=250, ex
     return res
 
 
-def eval_cspr_policy(args, cfg):
-    starts, targets = eval_pairs(cfg)
-    t = time.perf_counter()
-    rep, per_step, eps = evaluate(cfg, cspr_policy_act_fn(args.eval_cspr_policy), starts, targets, args.eval_steps)
-    rep["driver"] = "cspr policy (numpy f32 MLP) in the sb3-peer evaluator"
-    write_eval_outputs(args.out, rep, per_step, eps, starts, targets,
-                       {"policy": os.path.abspath(args.eval_cspr_policy), "final_eval_wall_s": time.perf_counter() - t})
-    print(format_report(rep), end="")
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -948,8 +857,7 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--eval-interval", type=int, help="env steps between evaluations (default train.eval_interval; 0: only at the end)")
     ap.add_argument("--eval-steps", type=int, help="shorten evaluation episodes to this many steps (default: the full task.episode_steps)")
-    ap.add_argument("--eval-only", metavar="MODEL", help="evaluate a saved SB3 model (model.zip) and exit")
-    ap.add_argument("--eval-cspr-policy", metavar="SAFETENSORS", help="evaluate a cspr policy.safetensors with this evaluator")
+    ap.add_argument("--eval-only", metavar="MODEL", help="export a saved SB3 model (model.zip) as a cspr policy into --out, score it by cspr eval, and exit")
     ap.add_argument("--parity-check", metavar="CSPR", help="compare the dynamics and pairs with the cspr binary CSPR")
     ap.add_argument("--parity-steps", type=int, default=400)
     args = ap.parse_args()
@@ -958,13 +866,11 @@ def main():
         sets.append(f"train.seed={args.seed}")
     if args.steps is not None:
         sets.append(f"train.total_env_steps={args.steps}")
-    cfg = load_config(args.config, sets)
+    args.config_text = resolved_config_text(args.config, sets)
+    cfg = tomllib.loads(args.config_text)
     if args.parity_check:
         check_supported(cfg, training=False)
         parity_check(args, cfg)
-    elif args.eval_cspr_policy:
-        check_supported(cfg, training=False)
-        eval_cspr_policy(args, cfg)
     elif args.eval_only:
         check_supported(cfg, training=False)
         eval_only(args, cfg)

@@ -11,17 +11,19 @@ same pairs are meaningful). Compared with the tuned PD (omega_n 12, zeta 0.8): a
 toward the target sqrt(2 a_b eps), capped by k_lin eps, tracked with gain k_v) and the same law with
 a weaker braking deceleration when the target is above (only gravity pulls down).
 
-    python3 scripts/pd-headroom.py        # about 30 s on one core (numpy)
+    python3 scripts/research/pd-headroom.py        # about 30 s on one core (numpy)
 """
 import pathlib
+import sys
 
 import numpy as np
 
-from cspr_env import Params, apply_walls, box_lsq_tensions, cable_units, load_config, rk4_step
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))  # scripts/, for cspr_env
+from cspr_env import Params, apply_walls, box_lsq_tensions, cable_units, load_config, rk4_step  # noqa: E402
 
 # The robot, step and walls of configs/residual-pd.toml (Table 1, RK4 at 5 ms, tensions in [0, 20] N),
 # stepped by cspr_env's physics (the numpy copy that sb3-peer.py --parity-check holds to cspr).
-P = Params(load_config(pathlib.Path(__file__).resolve().parent.parent / 'configs' / 'residual-pd.toml'))
+P = Params(load_config(pathlib.Path(__file__).resolve().parents[2] / 'configs' / 'residual-pd.toml'))
 A = np.array(P.anchors); m = P.mass; g = np.array([P.gx, P.gy]); dt = P.dt; t_hi = P.t_hi
 lo = np.array([P.walls['x'][0], P.walls['y'][0]]); hi = np.array([P.walls['x'][1], P.walls['y'][1]])
 

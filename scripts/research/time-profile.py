@@ -3,9 +3,9 @@
 chosen times, and the mean over 20 s, from `ocp-bound.py`'s per-step curves (PD and plan) beside
 `cspr eval --pairs ... --out DIR`'s eval_steps.csv for each policy, all on the same pairs.
 
-    python3 scripts/ocp-bound.py 400 40 PAIRS.csv OCP.csv
+    python3 scripts/research/ocp-bound.py 400 40 PAIRS.csv OCP.csv
     cspr eval --policy P.safetensors --pairs PAIRS.csv --backend cpu --out DIR
-    python3 scripts/time-profile.py OCP.csv NAME=DIR/eval_steps.csv ...
+    python3 scripts/research/time-profile.py OCP.csv NAME=DIR/eval_steps.csv ...
 """
 import csv
 import sys

@@ -16,8 +16,8 @@ IPOPT finds a local optimum (and where the plan scores worse than the PD, the PD
 the PD on the same pairs are meaningful (cspr's evaluation set is not reproduced here).
 
     pip install numpy casadi
-    python3 scripts/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv] [CURVES.csv]   # 3-5 s a pair on one core
-    python3 scripts/ocp-bound.py --cspr-eval configs/residual-pd.toml 200 200   # on cspr's evaluation set
+    python3 scripts/research/ocp-bound.py [N=400] [pairs=200] [PAIRS.csv] [CURVES.csv]   # 3-5 s a pair on one core
+    python3 scripts/research/ocp-bound.py --cspr-eval configs/residual-pd.toml 200 200   # on cspr's evaluation set
 
 With a third argument it also writes its pairs as a CSV that `cspr eval --pairs` reads, so the
 numpy loop can be checked against cspr's f64 reference: on the 200 pairs,

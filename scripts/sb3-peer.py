@@ -100,6 +100,10 @@ Checks (--parity-check CSPR; results on paper-free-r1 and paper-r3, cspr release
     14 terminations and the auto-resets, and the final f64 state bitwise equal (deviation 0).
   * `cspr eval --controller pd` on its seeded set and on our pairs (--pairs): identical reports, so the
     100 evaluation pairs are cspr's.
+  * The export: a 2000-step SB3 run (paper-r3, [32, 32] networks) scored by `cspr eval --policy` on its
+    policy.safetensors gives the final error SB3's own actor gets in the numpy evaluator this script had
+    before (to 7e-11 relative; mean error 2e-10); the file writer reproduces a cspr-written policy byte
+    for byte.
 
 Timing: torch.set_num_threads(--threads, default 1); OMP/MKL/OpenBLAS threads are set to the same
 count before torch is imported. The numpy env step costs about 0.2 ms (about 40 s per 200k steps,
@@ -433,7 +437,8 @@ def run_info(config_path, seed, cfg, threads, started, ended=None, done=None):
     """run.json as cspr writes it (COORD.md's contract), so that `cspr report` groups SB3's runs apart
     from cspr's (group "sb3-" + the config's name) and says what made them. cspr_version is the
     binary that resolved the config and scores the policy; the learner is SB3's (PyTorch, f32)."""
-    ver = subprocess.run([cspr_bin(), "--version"], capture_output=True, text=True).stdout.strip() or None
+    ver = subprocess.run([cspr_bin(), "--version"], capture_output=True, text=True).stdout.strip()
+    ver = ver.split()[-1] if ver else None  # "cspr 0.1.0" -> "0.1.0"
     planned = int(cfg["train"]["total_env_steps"])
     return {
         "group": "sb3-" + os.path.splitext(os.path.basename(config_path))[0], "seed": seed,
@@ -634,6 +639,7 @@ def train(args, cfg):
         "config": os.path.abspath(args.config),
     }
     rep.update(extra)  # cspr's report, plus the peer's counts and timings (`cspr report` reads them)
+    rep["driver"] = "sb3-sac (its actor as policy.safetensors, scored by cspr eval)"
     with open(os.path.join(out, "eval.json"), "w") as f:
         json.dump(rep, f, indent=2)
     with open(os.path.join(out, "run.json"), "w") as f:

@@ -151,9 +151,10 @@ def plan(root: pathlib.Path, commits: dict) -> dict:
         run = root / f"results/vs-sb3/extra-seeds/sb3/walls-r3-seed-{seed}"
         cmd = ["scripts/sb3-peer.py", "--config", "configs/paper-r3.toml", "--seed", str(seed), "--steps", "200000"]
         out[run] = base(run, SOURCE_REPRO, EPYC, None, command_line=cmd, cspr=False)
-    # SB3 seeds 0-2: the machine of each is not stated (Sapphire Rapids or AMD EPYC).
+    # SB3 seeds 0-2 (REPRODUCTION.md's SB3 section): the AMD EPYC VM, but walls r1 seed 2 (machine not stated).
     for run in sorted((root / "results/vs-sb3/sb3").glob("*-seed-*")):
-        out[run] = base(run, SOURCE_REPRO, None, None, cspr=False)
+        machine = None if run.name == "walls-r1-seed-2" else EPYC
+        out[run] = base(run, SOURCE_REPRO, machine, None, cspr=False)
     # Classical baseline (README): residual-pd.toml seeds 0-2 (‡ Sapphire Rapids, bf16 on AMX), the same
     # on the AMD EPYC VM (§, f32), apg-pd.toml seeds 0-2 (†, AMD EPYC, f32, one thread).
     for seed in (0, 1, 2):

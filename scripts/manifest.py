@@ -73,7 +73,7 @@ def main() -> int:
                 old_rows = set(text.splitlines()) if text else set()
                 new_rows = set(new.splitlines())
                 for line in sorted(new_rows - old_rows):
-                    print(f"{manifest}: missing or changed: {line}", file=sys.stderr)
+                    print(f"{manifest}: on disk but not listed (or changed): {line}", file=sys.stderr)
                 for line in sorted(old_rows - new_rows):
                     print(f"{manifest}: listed but not on disk (or changed): {line}", file=sys.stderr)
                 bad += 1

@@ -8,6 +8,11 @@ use candle_core::Device;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+/// The metadata's `format`: the key set of `metadata` (docs/policy-format.md).
+pub const POLICY_FORMAT: &str = "cspr-policy-v2";
+/// The metadata's `robot`: the only robot cspr models, a point mass on two cables in a plane.
+pub const ROBOT: &str = "planar_point_mass_2_cables";
+
 pub struct Policy {
     pub path: PathBuf,
     pub actor: Actor,
@@ -31,9 +36,10 @@ impl Policy {
     }
 }
 
-/// What `policy.safetensors` carries besides the weights (README, "Policy export"): enough to run
-/// the policy in closed loop with nothing else (robot, step, observation and action maps), and the
-/// whole training config. Values are plain numbers, words, or JSON arrays.
+/// What `policy.safetensors` carries besides the weights (docs/policy-format.md, one row per key):
+/// enough to run the policy in closed loop with nothing else (robot, step, observation and action
+/// maps), and the whole training config. Values are plain numbers, words, or JSON arrays.
+/// `cspr-policy-v2` added `robot`; a robot with more cables gets its own `robot` value.
 pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     let (r, t) = (&cfg.robot, &cfg.task);
     let arr = |v: [f64; 2]| format!("[{:?}, {:?}]", v[0], v[1]);
@@ -46,7 +52,8 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
         _ => t.walls,
     };
     let mut m = HashMap::new();
-    m.insert("format".into(), "cspr-policy-v1".into());
+    m.insert("format".into(), POLICY_FORMAT.into());
+    m.insert("robot".into(), ROBOT.into());
     m.insert("obs_dim".into(), OBS_DIM.to_string());
     m.insert("act_dim".into(), ACT_DIM.to_string());
     m.insert("observation".into(), word(&t.observation));

@@ -1,5 +1,5 @@
 //! The exported policy: the actor alone as safetensors in PyTorch's `[out, in]` convention, with
-//! the metadata a user needs to run it elsewhere (README, "Policy export"), and its reader.
+//! the metadata a user needs to run it elsewhere (docs/policy-format.md), and its reader.
 use std::collections::HashMap;
 use std::path::Path;
 

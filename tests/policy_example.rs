@@ -292,7 +292,7 @@ fn policy_format(path: &Path) -> Option<String> {
 }
 
 /// The keys the program needs for a `pd_residual` policy on the relative observation: removing
-/// any one is an error naming it. Each one is in cspr's metadata.
+/// any one is an error naming it. Each one is in cspr's metadata (and `cspr.format`, below).
 const NEEDED: &[&str] = &[
     "format", "robot", "obs_dim", "act_dim", "activation", "anchor1", "anchor2", "mass", "gravity", "t_hi", "dt",
     "integrator", "workspace", "workspace_box", "episode_steps", "observation", "obs_error_scale", "action",
@@ -321,11 +321,34 @@ fn a_missing_key_or_an_unknown_value_stops_the_program_naming_it() {
     export(&cfg, 3, &ok, |_| {});
     run_program(&script, &ok, "0.4,0.1", "0.7,-0.1", 10).expect("the unedited policy runs");
 
+    // Every key the program reads by name is one cspr writes.
+    let (_, written) = cspr::sac::Actor::load_exported(&ok, &Device::Cpu).unwrap();
+    let program = std::fs::read_to_string(&script).unwrap();
+    let mut read = std::collections::BTreeSet::new();
+    for call in ["md.text(\"", "md.word(\"", "md.number(\"", "md.integer(\"", "md.array(\""] {
+        for rest in program.split(call).skip(1) {
+            let key = rest.split('"').next().unwrap();
+            assert!(written.contains_key(key), "the program reads metadata {key}, which cspr does not write");
+            read.insert(key.to_string());
+        }
+    }
+    // The scan finds them (a failing scan would pass the loop above vacuously).
+    assert!(read.contains("pd_kp") && read.contains("workspace_box") && read.len() >= 20, "metadata reads found: {read:?}");
+
     for key in NEEDED {
-        assert!(cspr::policy::metadata(&cfg).contains_key(*key), "cspr's metadata lacks {key}");
+        assert!(written.contains_key(*key), "cspr's metadata lacks {key}");
         let err = fails(&|m| drop(m.remove(*key)), key);
         assert!(err.contains(&format!("metadata {key} is missing")), "without {key}: {err}");
     }
+    // The reserved `cspr.format` cannot be left out through the export API: rename it in the
+    // header (same length, so the offsets stay right).
+    let mut bytes = std::fs::read(&ok).unwrap();
+    let at = bytes.windows(13).position(|w| w == b"\"cspr.format\"").unwrap();
+    bytes[at + 11] = b'X';
+    let renamed = dir.path().join("renamed.safetensors");
+    std::fs::write(&renamed, bytes).unwrap();
+    let (code, err) = run_program(&script, &renamed, "0.4,0.1", "0.7,-0.1", 10).expect_err("cspr.format renamed");
+    assert!(code == Some(2) && err.contains("metadata cspr.format is missing"), "{code:?} {err}");
     for (key, value) in [
         ("action", "pd_magic"),
         ("observation", "raw"),

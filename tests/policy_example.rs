@@ -18,27 +18,36 @@ const MARKER: &str = "## One whole episode in numpy";
 const TOL_P: f64 = 1e-6; // m
 const TOL_V: f64 = 1e-5; // m/s (the CSV's velocity is the float32 observation's)
 
-fn python() -> String {
-    std::env::var("CSPR_PYTHON").unwrap_or_else(|_| "python3".into())
+/// The interpreter: `CSPR_PYTHON` if set, else the first of `python3` and Debian's `/usr/bin/python3`
+/// (which README's setup gives numpy, and which a pyenv `python3` may shadow on PATH) that imports
+/// numpy. Panics (never skips) when none does.
+fn python() -> &'static str {
+    static PY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    PY.get_or_init(find_python)
 }
 
-/// Writes the documented program, verbatim, into `dir`; panics (never skips) when the
-/// interpreter or numpy is missing.
-fn documented_program(dir: &Path) -> PathBuf {
-    let py = python();
-    let probe = Command::new(&py).args(["-c", "import numpy"]).output();
-    match probe {
-        Ok(o) if o.status.success() => {}
-        other => panic!(
-            "tests/policy_example.rs runs docs/policy-format.md's Python program and needs `{py}` with numpy \
-             ({}). Install it: `{py} -m pip install numpy`, or on Debian `apt-get install python3-numpy` \
-             and run with CSPR_PYTHON=/usr/bin/python3.",
-            match other {
-                Ok(o) => String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or_default().to_string(),
-                Err(e) => format!("cannot run it: {e}"),
-            }
-        ),
+fn find_python() -> String {
+    let has_numpy = |py: &str| Command::new(py).args(["-c", "import numpy"]).output().map(|o| o.status.success());
+    if let Ok(py) = std::env::var("CSPR_PYTHON") {
+        match has_numpy(&py) {
+            Ok(true) => return py,
+            other => panic!("CSPR_PYTHON={py}: cannot import numpy with it ({other:?})"),
+        }
     }
+    for py in ["python3", "/usr/bin/python3"] {
+        if let Ok(true) = has_numpy(py) {
+            return py.into();
+        }
+    }
+    panic!(
+        "tests/policy_example.rs runs docs/policy-format.md's Python program and needs python3 with numpy: \
+         neither `python3` nor /usr/bin/python3 imports numpy. Install it (`apt-get install python3-numpy`, or \
+         `python3 -m pip install numpy`), or name an interpreter with CSPR_PYTHON."
+    )
+}
+
+/// Writes the documented program, verbatim, into `dir`.
+fn documented_program(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(DOC).unwrap();
     let after = text.split_once(&format!("\n{MARKER}\n")).unwrap_or_else(|| panic!("{DOC}: no heading {MARKER:?}")).1;
     let body = after.split_once("\n```python\n").unwrap_or_else(|| panic!("{DOC}: no ```python block after {MARKER:?}")).1;

@@ -8,6 +8,7 @@
 //! stepping N environments) and [`gpu`] (the WGSL kernels through wgpu, on the context of
 //! `crate::gpu`).
 pub mod action;
+pub mod allocation;
 pub mod control;
 pub mod cpu;
 pub mod dynamics;

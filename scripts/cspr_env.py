@@ -115,7 +115,10 @@ MIN_CABLE_LENGTH = 1e-9
 class Params:
     def __init__(self, cfg, episode_steps=None):
         r, t = cfg["robot"], cfg["task"]
-        self.anchors = [tuple(map(float, r["anchor1"])), tuple(map(float, r["anchor2"]))]
+        # The paper's robot only: two planar cables (cspr's `robot.anchors`, one point per cable).
+        if len(r["anchors"]) != 2 or any(len(a) != 2 for a in r["anchors"]):
+            raise SystemExit("cspr_env.py models the 2-cable planar robot only; robot.anchors = %r" % (r["anchors"],))
+        self.anchors = [tuple(map(float, a)) for a in r["anchors"]]
         self.mass = float(r["mass"])
         self.gx, self.gy = map(float, r["gravity"])
         self.t_max = float(r["t_max"])

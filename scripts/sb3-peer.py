@@ -250,7 +250,7 @@ def policy_metadata(cfg, cfg_text):
         "residual_scale": rust_f64(t["residual_scale"]), "residual_fade": rust_f64(t["residual_fade"]),
         "residual_fade_speed": rust_f64(t["residual_fade_speed"]),
         "pd_kp": rust_f64(wn * wn), "pd_kd": rust_f64(2.0 * z * wn),
-        "anchor1": arr(r["anchor1"]), "anchor2": arr(r["anchor2"]), "mass": rust_f64(r["mass"]),
+        "anchor1": arr(r["anchors"][0]), "anchor2": arr(r["anchors"][1]), "mass": rust_f64(r["mass"]),
         "gravity": arr(r["gravity"]), "dt": rust_f64(t["dt"]), "integrator": t["integrator"],
         "workspace": t["workspace"], "workspace_box": f"[{arr(box['x'])}, {arr(box['y'])}]",
         "episode_steps": str(int(t["episode_steps"])), "activation": s["activation"],

@@ -1,8 +1,9 @@
 //! Evaluation on a fixed, seeded set of start/target pairs: full episodes, batched, shared by
 //! learned policies and classical controllers (`cspr eval --policy` / `--controller pd`).
-use crate::config::{Config, ControlConfig};
+use crate::config::{Config, ControlConfig, MAX_CABLES};
 use crate::env::dynamics::{self, Params, V2};
-use crate::env::{rng, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
+use crate::env::robot::{self, Robot, V3};
+use crate::env::{rng, BatchedEnv, Input, FLAG_TERMINATED};
 use crate::sac::Actor;
 use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
@@ -27,8 +28,8 @@ impl Driver<'_> {
 
 /// Deterministic actions of an actor for a batch of observations.
 pub fn policy_actions(actor: &Actor, device: &Device, obs: &[f32]) -> Result<Vec<f32>> {
-    let n = obs.len() / OBS_DIM;
-    let t = Tensor::from_slice(obs, (n, OBS_DIM), device)?;
+    let n = obs.len() / actor.obs_dim();
+    let t = Tensor::from_slice(obs, (n, actor.obs_dim()), device)?;
     let a = actor.deterministic(&t)?;
     Ok(a.flatten_all()?.to_vec1::<f32>()?)
 }
@@ -37,29 +38,58 @@ pub fn policy_actions(actor: &Actor, device: &Device, obs: &[f32]) -> Result<Vec
 /// evaluation seed (the same for every run, apart from the training seed).
 #[derive(Debug, Clone)]
 pub struct EvalSet {
+    /// The pairs' x and y (the whole point for a planar robot).
     pub starts: Vec<[f64; 2]>,
     pub targets: Vec<[f64; 2]>,
-    /// Target can be held at rest within the tension range (NOTES.md), with `eval.hold_margin`.
+    /// The pairs as 3-D points (z = 0 for a planar robot): what the env is reset to.
+    pub starts3: Vec<[f64; 3]>,
+    pub targets3: Vec<[f64; 3]>,
+    /// Target can be held at rest within the tension range (NOTES.md), with `eval.hold_margin`:
+    /// the paper robot's 2x2 solve, the allocation for any other robot.
     pub holdable: Vec<bool>,
+}
+
+/// Is `t` holdable for the robot of `cfg` (`eval.hold_margin` kept free)?
+fn holdable_point(cfg: &Config, t: [f64; 3]) -> bool {
+    if cfg.robot.is_planar_two_cable() {
+        dynamics::holdable(V2::new(t[0], t[1]), &Params::from_config(cfg), cfg.eval.hold_margin)
+    } else {
+        match Robot::from_config(cfg) {
+            Ok(r) => robot::holdable(V3::from(t), &r, cfg.eval.hold_margin),
+            Err(_) => false,
+        }
+    }
 }
 
 impl EvalSet {
     pub fn from_config(cfg: &Config, episodes: usize, seed: u64) -> Self {
-        let prm = Params::from_config(cfg);
-        let mut set = EvalSet { starts: vec![], targets: vec![], holdable: vec![] };
-        for i in 0..episodes as u32 {
-            let (s, t) = rng::sample_pair(seed, i, 0, &prm);
-            set.starts.push([s.x, s.y]);
-            set.targets.push([t.x, t.y]);
-            set.holdable.push(dynamics::holdable(t, &prm, cfg.eval.hold_margin));
+        let (mut starts, mut targets) = (vec![], vec![]);
+        if cfg.robot.is_planar_two_cable() {
+            let prm = Params::from_config(cfg);
+            for i in 0..episodes as u32 {
+                let (s, t) = rng::sample_pair(seed, i, 0, &prm);
+                starts.push([s.x, s.y, 0.0]);
+                targets.push([t.x, t.y, 0.0]);
+            }
+        } else if let Ok(r) = Robot::from_config(cfg) {
+            for i in 0..episodes as u32 {
+                let (s, t) = robot::sample_pair(seed, i, 0, &r);
+                starts.push([s.x, s.y, s.z]);
+                targets.push([t.x, t.y, t.z]);
+            }
         }
-        set
+        Self::from_pairs3(cfg, starts, targets)
     }
     /// Given pairs (another tool's, say), holdability judged as for the seeded set.
     pub fn from_pairs(cfg: &Config, starts: Vec<[f64; 2]>, targets: Vec<[f64; 2]>) -> Self {
-        let prm = Params::from_config(cfg);
-        let holdable = targets.iter().map(|&t| dynamics::holdable(V2::from(t), &prm, cfg.eval.hold_margin)).collect();
-        EvalSet { starts, targets, holdable }
+        let lift = |v: Vec<[f64; 2]>| v.into_iter().map(|p| [p[0], p[1], 0.0]).collect();
+        Self::from_pairs3(cfg, lift(starts), lift(targets))
+    }
+    /// Pairs of 3-D points (z = 0 for a planar robot).
+    pub fn from_pairs3(cfg: &Config, starts3: Vec<[f64; 3]>, targets3: Vec<[f64; 3]>) -> Self {
+        let holdable = targets3.iter().map(|&t| holdable_point(cfg, t)).collect();
+        let flat = |v: &[[f64; 3]]| v.iter().map(|p| [p[0], p[1]]).collect();
+        EvalSet { starts: flat(&starts3), targets: flat(&targets3), starts3, targets3, holdable }
     }
 
     /// Pairs from a CSV file with the header `start_x,start_y,target_x,target_y` (m), one pair
@@ -71,8 +101,12 @@ impl EvalSet {
         struct Row {
             start_x: f64,
             start_y: f64,
+            #[serde(default)]
+            start_z: Option<f64>,
             target_x: f64,
             target_y: f64,
+            #[serde(default)]
+            target_z: Option<f64>,
         }
         let mut rd = csv::Reader::from_path(path).with_context(|| format!("cannot read the pairs file {}", path.display()))?;
         let (mut starts, mut targets) = (vec![], vec![]);
@@ -82,11 +116,13 @@ impl EvalSet {
             })?;
             let v = [r.start_x, r.start_y, r.target_x, r.target_y];
             ensure!(v.iter().all(|x| x.is_finite()), "{}: pair {} has a value that is not finite: {v:?}", path.display(), i + 1);
-            starts.push([r.start_x, r.start_y]);
-            targets.push([r.target_x, r.target_y]);
+            let (sz, tz) = (r.start_z.unwrap_or(0.0), r.target_z.unwrap_or(0.0));
+            ensure!(sz.is_finite() && tz.is_finite(), "{}: pair {} has a z that is not finite", path.display(), i + 1);
+            starts.push([r.start_x, r.start_y, sz]);
+            targets.push([r.target_x, r.target_y, tz]);
         }
         ensure!(!starts.is_empty(), "{}: no pairs (a header start_x,start_y,target_x,target_y, then one row a pair)", path.display());
-        Ok(Self::from_pairs(cfg, starts, targets))
+        Ok(Self::from_pairs3(cfg, starts, targets))
     }
 
     pub fn len(&self) -> usize {
@@ -141,6 +177,11 @@ pub struct EvalReport {
     pub holdable: SubsetMetrics,
     /// How many targets cannot be held at rest (reported, not hidden).
     pub unholdable_count: usize,
+    /// Robots with a tension allocation (`env/robot.rs`): the fraction of steps whose commanded
+    /// force no tension set in the limits could give (the nearest force was applied). Absent for
+    /// the paper's robot, whose box least squares does not flag.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub infeasible_step_fraction: Option<f64>,
     /// Mean error over episodes at every step (the paper's Fig. 5); not in the JSON.
     #[serde(skip)]
     pub per_step_mean_error: Vec<f64>,
@@ -159,7 +200,7 @@ struct EpisodeAcc {
     at_limit_steps: u64,
     sum_final_sq: f64,
     /// The tensions of the step before, and the sum of |change| over steps and cables.
-    last_tension: Option<[f64; 2]>,
+    last_tension: Option<[f64; MAX_CABLES]>,
     sum_tension_change: f64,
     tension_changes: u64,
     /// The error at the terminal state, once the episode has terminated (the env has reset
@@ -175,16 +216,14 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
     let steps = cfg.task.episode_steps;
     let final_from = steps - ((steps as f64 * cfg.eval.final_fraction).ceil() as u32).clamp(1, steps);
     let thr = cfg.eval.success_threshold;
-    let limit_tol = 1e-4 * prm.t_hi;
-    let mut obs = env.reset_to(&set.starts, &set.targets)?;
+    // Each cable's range [lo, hi] and the tolerance of "at a limit" (1e-4 of hi).
+    let m = env.tension_dim();
+    let lims: Vec<(f64, f64, f64)> = (0..m).map(|j| (cfg.robot.t_min.get(j), cfg.robot.t_hi_of(j), 1e-4 * cfg.robot.t_hi_of(j))).collect();
+    let mut obs = env.reset_to3(&set.starts3, &set.targets3)?;
     env.set_record_tension(true);
     let mut acc = vec![EpisodeAcc::default(); n];
     let mut per_step = Vec::with_capacity(steps as usize);
-    let mut starts_v: Vec<V2> = set.starts.iter().map(|s| V2::from(*s)).collect();
-    for (i, s) in starts_v.iter_mut().enumerate() {
-        // The controller's reference starts where the walls put the mass.
-        *s = rng::start_state(*s, V2::from(set.targets[i]), 0, &prm).p;
-    }
+    let infeasible_before = env.infeasible_steps();
     for k in 0..steps {
         let out = match driver {
             Driver::Policy { actor, device } => {
@@ -212,19 +251,25 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             if !live {
                 continue;
             }
-            for j in 0..ACT_DIM {
-                let t = out.tension[ACT_DIM * i + j] as f64;
-                a.peak_tension = a.peak_tension.max(t);
+            let mut t = [0.0f64; MAX_CABLES];
+            for j in 0..m {
+                t[j] = out.tension[m * i + j] as f64;
+                a.peak_tension = a.peak_tension.max(t[j]);
             }
-            let t0 = out.tension[ACT_DIM * i] as f64;
-            let t1 = out.tension[ACT_DIM * i + 1] as f64;
-            if let Some([p0, p1]) = a.last_tension {
-                a.sum_tension_change += (t0 - p0).abs() + (t1 - p1).abs();
-                a.tension_changes += 2;
+            if let Some(p) = a.last_tension {
+                let mut change = (t[0] - p[0]).abs();
+                for j in 1..m {
+                    change += (t[j] - p[j]).abs();
+                }
+                a.sum_tension_change += change;
+                a.tension_changes += m as u64;
             }
-            a.last_tension = Some([t0, t1]);
-            let at = |t: f64| t <= limit_tol || t >= prm.t_hi - limit_tol;
-            if at(t0) || at(t1) {
+            a.last_tension = Some(t);
+            let at = |j: usize| {
+                let (lo, hi, tol) = lims[j];
+                t[j] <= lo + tol || t[j] >= hi - tol
+            };
+            if (0..m).any(at) {
                 a.at_limit_steps += 1;
             }
         }
@@ -259,6 +304,8 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         all,
         holdable,
         unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
+        infeasible_step_fraction: (!cfg.robot.is_planar_two_cable())
+            .then(|| (env.infeasible_steps() - infeasible_before) as f64 / (n as f64 * steps as f64)),
         per_step_mean_error: per_step,
         final_errors,
     })
@@ -339,6 +386,9 @@ pub fn format_report(report: &EvalReport) -> String {
         a.final_spread * 1e3,
         h.final_spread * 1e3
     );
+    if let Some(f) = report.infeasible_step_fraction {
+        s += &format!("  steps whose force no tension set could give (nearest force applied): {:.2} %\n", f * 100.0);
+    }
     if a.terminated_fraction > 0.0 {
         s += &format!("  terminated early: {:.1} % of episodes\n", a.terminated_fraction * 100.0);
     }

@@ -36,6 +36,12 @@ impl Policy {
     }
 }
 
+/// The `robot` value of a point mass on `cables` cables in `d` dimensions other than the paper's
+/// (`point_mass_3d_8_cables`); docs/policy-format.md's program covers `ROBOT` only.
+pub fn robot_name(d: usize, cables: usize) -> String {
+    format!("point_mass_{d}d_{cables}_cables")
+}
+
 /// What `policy.safetensors` carries besides the weights (docs/policy-format.md, one row per key):
 /// enough to run the policy in closed loop with nothing else (robot, step, observation and action
 /// maps), and the whole training config. Values are plain numbers, words, or JSON arrays.
@@ -53,24 +59,42 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     };
     let mut m = HashMap::new();
     m.insert("format".into(), POLICY_FORMAT.into());
-    m.insert("robot".into(), ROBOT.into());
-    m.insert("obs_dim".into(), OBS_DIM.to_string());
-    m.insert("act_dim".into(), ACT_DIM.to_string());
+    let (d, cables) = (r.dim(), r.cables());
+    let planar2 = r.is_planar_two_cable();
+    m.insert("robot".into(), if planar2 { ROBOT.into() } else { robot_name(d, cables) });
+    let act_dim = match t.action {
+        crate::config::ActionMode::PdAccelResidual => d,
+        _ => cables,
+    };
+    m.insert("obs_dim".into(), if planar2 { OBS_DIM } else { 4 * d }.to_string());
+    m.insert("act_dim".into(), if planar2 { ACT_DIM } else { act_dim }.to_string());
+    m.insert("dim".into(), d.to_string());
+    m.insert("cables".into(), cables.to_string());
+    let list = |v: &[f64]| format!("[{}]", v.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(", "));
+    m.insert("anchors".into(), format!("[{}]", r.anchors.iter().map(|a| list(a)).collect::<Vec<_>>().join(", ")));
+    m.insert("t_min_each".into(), list(&(0..cables).map(|j| r.t_min.get(j)).collect::<Vec<_>>()));
+    m.insert("t_hi_each".into(), list(&(0..cables).map(|j| r.t_hi_of(j)).collect::<Vec<_>>()));
     m.insert("observation".into(), word(&t.observation));
     m.insert("obs_error_scale".into(), format!("{:?}", t.obs_error_scale));
     m.insert("action".into(), word(&t.action));
     m.insert("tension_mapping".into(), word(&r.tension_mapping));
-    m.insert("t_max".into(), format!("{:?}", r.t_max));
+    m.insert("t_max".into(), format!("{:?}", r.t_max.get(0)));
     m.insert("t_hi".into(), format!("{:?}", r.t_hi()));
     m.insert("residual_scale".into(), format!("{:?}", t.residual_scale));
     m.insert("residual_fade".into(), format!("{:?}", t.residual_fade));
     m.insert("residual_fade_speed".into(), format!("{:?}", t.residual_fade_speed));
     m.insert("pd_kp".into(), format!("{:?}", cfg.control.omega_n * cfg.control.omega_n));
     m.insert("pd_kd".into(), format!("{:?}", 2.0 * cfg.control.zeta * cfg.control.omega_n));
-    m.insert("anchor1".into(), arr(r.anchor1));
-    m.insert("anchor2".into(), arr(r.anchor2));
+    if planar2 {
+        m.insert("anchor1".into(), arr([r.anchors[0][0], r.anchors[0][1]]));
+        m.insert("anchor2".into(), arr([r.anchors[1][0], r.anchors[1][1]]));
+        m.insert("gravity".into(), arr([r.gravity[0], r.gravity[1]]));
+        } else {
+        m.insert("gravity".into(), list(&r.gravity));
+        let axes: Vec<String> = (0..d).map(|k| arr(walls.axis(k))).collect();
+        m.insert("workspace_box".into(), format!("[{}]", axes.join(", ")));
+    }
     m.insert("mass".into(), format!("{:?}", r.mass));
-    m.insert("gravity".into(), arr(r.gravity));
     m.insert("dt".into(), format!("{:?}", t.dt));
     m.insert("integrator".into(), word(&t.integrator));
     m.insert("workspace".into(), word(&t.workspace));

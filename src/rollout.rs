@@ -59,6 +59,10 @@ pub fn rollout(cfg: &Config, backend: Backend, start: [f64; 2], target: [f64; 2]
     if steps == 0 {
         return Err(ConfigError::new("--steps", "must be at least 1").into());
     }
+    if !cfg.robot.is_planar_two_cable() {
+        let m = format!("cspr rollout runs the 2-cable planar robot only so far; this one has {} cables in {} dimensions", cfg.robot.cables(), cfg.robot.dim());
+        return Err(ConfigError::new("robot.anchors", m).into());
+    }
     check_position(start, cfg, "--start")?;
     check_position(target, cfg, "--target")?;
     let open_loop_rows = match drive {

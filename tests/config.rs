@@ -1,5 +1,5 @@
 //! Config files parse, defaults are the paper's, and bad input is named.
-use cspr::config::{ActionMode, Config, Integrator, Observation, Reward, TensionMapping};
+use cspr::config::{ActionMode, Config, Integrator, Observation, PerCable, Reward, TensionMapping};
 
 fn shipped() -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/configs"))
@@ -49,10 +49,10 @@ fn every_shipped_config_parses_and_is_complete() {
 #[test]
 fn defaults_are_the_papers_table_1() {
     let c = Config::default();
-    assert_eq!(c.robot.anchor1, [0.0, -0.3]);
-    assert_eq!(c.robot.anchor2, [0.0, 0.3]);
+    assert_eq!(c.robot.anchors, vec![vec![0.0, -0.3], vec![0.0, 0.3]]);
     assert_eq!(c.robot.mass, 0.5);
-    assert_eq!(c.robot.t_max, 10.0);
+    assert_eq!(c.robot.t_max, PerCable::All(10.0));
+    assert_eq!(c.robot.t_min, PerCable::All(0.0));
     assert_eq!(c.robot.tension_mapping, TensionMapping::Paper);
     assert_eq!(c.robot.t_hi(), 20.0);
     assert_eq!(c.task.dt, 0.005);

@@ -23,7 +23,7 @@ fn rest(p: V2, prm: &Params) -> EnvState {
 
 #[test]
 fn zero_tension_is_exact_free_fall() {
-    let huge = Box2 { x: [-1e9, 1e9], y: [-1e9, 1e9] };
+    let huge = Box2::xy([-1e9, 1e9], [-1e9, 1e9]);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for integrator in [Integrator::Rk4, Integrator::Euler] {
         let prm = prm_with(|c| {
@@ -341,8 +341,8 @@ fn correlation(a: &[f64], b: &[f64]) -> f64 {
 #[test]
 fn resets_are_uniform_in_their_boxes() {
     let prm = prm_with(|c| {
-        c.task.start_box = Box2 { x: [0.0, 1.0], y: [-0.3, 0.3] };
-        c.task.target_box = Box2 { x: [0.2, 0.7], y: [-0.1, 0.25] };
+        c.task.start_box = Box2::xy([0.0, 1.0], [-0.3, 0.3]);
+        c.task.target_box = Box2::xy([0.2, 0.7], [-0.1, 0.25]);
     });
     let n = 100_000u32;
     // KS critical value at false-failure probability 1e-9 per axis: sqrt(ln(2 / 1e-9) / (2 n)).

@@ -5,7 +5,7 @@
 //!
 //! Needs python3 with numpy (CSPR_PYTHON names another interpreter); never skips.
 use candle_core::{Device, Tensor};
-use cspr::config::{ActionMode, Activation, Box2, Config, Integrator, Observation, TensionMapping, Workspace};
+use cspr::config::{ActionMode, Activation, Box2, Config, Integrator, Observation, PerCable, TensionMapping, Workspace};
 use cspr::env::{ACT_DIM, OBS_DIM};
 use cspr::sac::Learner;
 use std::collections::HashMap;
@@ -169,14 +169,14 @@ fn cases() -> Vec<Case> {
             up(c);
             c.sac.activation = Activation::Tanh;
             c.robot.tension_mapping = TensionMapping::Half;
-            c.robot.t_max = 20.0;
+            c.robot.t_max = PerCable::All(20.0);
             c.task.workspace = Workspace::Free;
-            c.task.free_box = Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] };
+            c.task.free_box = Box2::xy([0.005, 1.5], [-0.6, 0.6]);
         }), 300, false, true),
         case("residual, relative, tilted gravity, rk4, free", with(&|c| {
             c.task.action = ActionMode::Residual;
             c.task.workspace = Workspace::Free;
-            c.robot.gravity = [9.6, 0.4];
+            c.robot.gravity = vec![9.6, 0.4];
         }), 300, false, false),
         // Beside the anchors' span (|y| > 0.3) gravity cannot be held: t_static is clipped. The
         // mass swings wide, so float32 rounding of the network grows: 150 steps keep it far below
@@ -240,7 +240,7 @@ fn the_documented_program_runs_every_action_observation_integrator_and_workspace
         let obs = cspr::env::dynamics::observation(
             c.start.into(),
             [0.0, 0.0].into(),
-            c.cfg.robot.gravity.into(),
+            nalgebra::Vector2::new(c.cfg.robot.gravity[0], c.cfg.robot.gravity[1]),
             c.target.into(),
             &cspr::env::dynamics::Params::from_config(&c.cfg),
         );

@@ -133,6 +133,21 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         self.robot.validate()?;
         self.task.validate()?;
+        self.task.validate_for_robot(self.robot.dim())?;
+        if !self.robot.is_planar_two_cable() && self.train.algorithm == Algorithm::Apg {
+            return Err(format!(
+                "`train.algorithm` = \"apg\" differentiates the 2-cable planar robot's step only so far; this robot has {} cables in {} dimensions: use \"sac\"",
+                self.robot.cables(),
+                self.robot.dim()
+            ));
+        }
+        if !self.robot.is_planar_two_cable() && (self.train.backend == Backend::Gpu || self.eval_backend() == Backend::Gpu) {
+            return Err(format!(
+                "`train.backend` = \"gpu\" (or eval.backend) runs the 2-cable planar robot only, this robot has {} cables in {} dimensions: use \"cpu\"",
+                self.robot.cables(),
+                self.robot.dim()
+            ));
+        }
         self.sac.validate()?;
         self.train.validate()?;
         self.eval.validate()?;
@@ -172,7 +187,8 @@ fn require_finite(name: &str, v: &[f64]) -> Result<(), String> {
 
 /// `Err` naming `name` unless each axis of the box is a finite `[lo, hi]` with `lo <= hi`.
 fn check_box(name: &str, b: &Box2) -> Result<(), String> {
-    if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1]) || b.x.iter().chain(b.y.iter()).any(|v| !v.is_finite()) {
+    let z = b.z.unwrap_or([0.0, 0.0]);
+    if !(b.x[0] <= b.x[1] && b.y[0] <= b.y[1] && z[0] <= z[1]) || b.x.iter().chain(b.y.iter()).chain(z.iter()).any(|v| !v.is_finite()) {
         return Err(format!("`{name}`: each axis must be [lo, hi] with lo <= hi"));
     }
     Ok(())

@@ -71,12 +71,31 @@ pub enum ActionMode {
     PdAccelResidual,
 }
 
-/// An axis-aligned box, `x = [lo, hi]`, `y = [lo, hi]` (metres, x down).
+/// An axis-aligned box, `x = [lo, hi]`, `y = [lo, hi]` and, for a spatial robot, `z = [lo, hi]`
+/// (metres, x down). Planar robots leave `z` out.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Box2 {
     pub x: [f64; 2],
     pub y: [f64; 2],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z: Option<[f64; 2]>,
+}
+
+impl Box2 {
+    /// A planar box.
+    pub const fn xy(x: [f64; 2], y: [f64; 2]) -> Self {
+        Self { x, y, z: None }
+    }
+
+    /// Axis k's [lo, hi] (k = 2 is `z`, [0, 0] when absent).
+    pub fn axis(&self, k: usize) -> [f64; 2] {
+        match k {
+            0 => self.x,
+            1 => self.y,
+            _ => self.z.unwrap_or([0.0, 0.0]),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -131,7 +150,7 @@ pub struct TaskConfig {
 
 impl Default for TaskConfig {
     fn default() -> Self {
-        let paper_box = Box2 { x: [0.0, 1.0], y: [-0.3, 0.3] };
+        let paper_box = Box2::xy([0.0, 1.0], [-0.3, 0.3]);
         Self {
             dt: 0.005,
             episode_steps: 4000,
@@ -144,10 +163,10 @@ impl Default for TaskConfig {
             start_box: paper_box,
             target_box: paper_box,
             workspace: Workspace::Walls,
-            walls: Box2 { x: [0.005, 1.5], y: [-0.6, 0.6] },
+            walls: Box2::xy([0.005, 1.5], [-0.6, 0.6]),
             k_distance: 0.0,
             k_rate: 0.0,
-            free_box: Box2 { x: [-3.0, 3.0], y: [-3.0, 3.0] },
+            free_box: Box2::xy([-3.0, 3.0], [-3.0, 3.0]),
             terminate_penalty: 100.0,
             observation: Observation::Paper,
             action: ActionMode::Absolute,
@@ -183,6 +202,35 @@ impl TaskConfig {
         check_box("task.free_box", &self.free_box)?;
         if self.episode_steps == 0 {
             return Err("`task.episode_steps` must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The boxes in the robot's dimension `d` (`z` given exactly when d = 3), and a target box
+    /// that meets the workspace (the paper's reaches 5 mm past its walls: overlap is asked, not
+    /// containment). The message names the field.
+    pub fn validate_for_robot(&self, d: usize) -> Result<(), String> {
+        let boxes = [
+            ("task.start_box", &self.start_box),
+            ("task.target_box", &self.target_box),
+            ("task.walls", &self.walls),
+            ("task.free_box", &self.free_box),
+        ];
+        for (name, b) in boxes {
+            match (d, b.z.is_some()) {
+                (3, false) => return Err(format!("`{name}` needs z = [lo, hi]: the robot's anchors are 3-D")),
+                (2, true) => return Err(format!("`{name}` has z, but the robot's anchors are 2-D")),
+                _ => {}
+            }
+        }
+        let ws = match self.workspace {
+            Workspace::Free => &self.free_box,
+            Workspace::Walls | Workspace::Terminate => &self.walls,
+        };
+        let t = &self.target_box;
+        let meets = (0..d).all(|k| t.axis(k)[0] <= ws.axis(k)[1] && t.axis(k)[1] >= ws.axis(k)[0]);
+        if !meets {
+            return Err("`task.target_box` lies outside the workspace (task.walls, or task.free_box when workspace = free)".into());
         }
         Ok(())
     }

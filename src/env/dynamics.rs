@@ -57,10 +57,10 @@ impl Params {
         let t = &cfg.task;
         let t_hi = r.t_hi();
         Self {
-            anchors: [V2::from(r.anchor1), V2::from(r.anchor2)],
+            anchors: [0, 1].map(|j| V2::new(r.anchors[j][0], r.anchors[j][1])),
             mass: r.mass,
-            gravity: V2::from(r.gravity),
-            t_max: r.t_max,
+            gravity: V2::new(r.gravity[0], r.gravity[1]),
+            t_max: r.t_max.get(0),
             t_hi,
             t_scale: t_hi / 2.0,
             dt: t.dt,

@@ -11,20 +11,25 @@ pub mod action;
 pub mod allocation;
 pub mod control;
 pub mod cpu;
+pub mod cpu_robot;
 pub mod dynamics;
 pub mod gpu;
 pub mod jacobian;
 pub mod rng;
+pub mod robot;
 
 pub use cpu::CpuEnv;
+pub use cpu_robot::RobotEnv;
 pub use dynamics::Params;
 pub use gpu::GpuEnv;
 
 use crate::config::{Backend, Config, ControlConfig};
 
-/// Observation floats per environment: [p, v, a, p_d] (or the relative layout).
+/// Observation floats per environment of the paper's robot: [p, v, a, p_d] (or the relative
+/// layout); a robot of d dimensions has 4d ([`BatchedEnv::obs_dim`], `robot::Robot::obs_dim`).
 pub const OBS_DIM: usize = 8;
-/// Action floats per environment: two normalized tensions.
+/// Action floats per environment of the paper's robot: two normalized tensions (m cables: m,
+/// [`BatchedEnv::act_dim`]).
 pub const ACT_DIM: usize = 2;
 
 /// Bits of `StepOutput::flags`.
@@ -32,6 +37,10 @@ pub const FLAG_TERMINATED: u32 = 1;
 pub const FLAG_TRUNCATED: u32 = 2;
 /// The action held a NaN (replaced by 0 before use).
 pub const FLAG_INVALID_ACTION: u32 = 4;
+/// The step's commanded force had no tension set within the limits: the allocation applied the
+/// nearest force the limits allow (robots of `env/robot.rs`; the paper path's box least squares
+/// does not flag).
+pub const FLAG_INFEASIBLE: u32 = 8;
 
 /// What one batched step returns, row-major over environments.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -69,6 +78,9 @@ impl StepOutput {
     pub fn invalid_actions(&self) -> usize {
         self.flags.iter().filter(|f| *f & FLAG_INVALID_ACTION != 0).count()
     }
+    pub fn infeasible(&self) -> usize {
+        self.flags.iter().filter(|f| *f & FLAG_INFEASIBLE != 0).count()
+    }
 }
 
 /// How the step's input is read.
@@ -92,6 +104,32 @@ pub struct EnvSnapshot {
 
 pub trait BatchedEnv {
     fn num_envs(&self) -> usize;
+    /// Dimension of the robot's space (2: the plane, 3: space).
+    fn dim(&self) -> usize {
+        2
+    }
+    /// Observation floats per environment (4 d).
+    fn obs_dim(&self) -> usize {
+        OBS_DIM
+    }
+    /// Action floats per environment (m, or d for `pd_accel_residual`).
+    fn act_dim(&self) -> usize {
+        ACT_DIM
+    }
+    /// Tensions per environment (m): the width of `Input::Tensions` and `StepOutput::tension`.
+    fn tension_dim(&self) -> usize {
+        ACT_DIM
+    }
+    /// `reset_to` with points of 3 coordinates (z = 0 for a planar robot, whose backends take
+    /// the first two).
+    fn reset_to3(&mut self, starts: &[[f64; 3]], targets: &[[f64; 3]]) -> anyhow::Result<Vec<f32>> {
+        let flat = |v: &[[f64; 3]]| v.iter().map(|p| [p[0], p[1]]).collect::<Vec<_>>();
+        self.reset_to(&flat(starts), &flat(targets))
+    }
+    /// Steps so far whose commanded force had no tension set in the limits (`FLAG_INFEASIBLE`).
+    fn infeasible_steps(&self) -> u64 {
+        0
+    }
     /// "cpu" or "gpu (<adapter name>, <backend>)".
     fn describe(&self) -> String;
     /// Start every environment's episode 0 from `seed`; returns the observations.
@@ -117,6 +155,12 @@ pub trait BatchedEnv {
 
 /// Build the backend named by `backend` for `num_envs` environments.
 pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
+    if !cfg.robot.is_planar_two_cable() {
+        return match backend {
+            Backend::Cpu => Ok(Box::new(RobotEnv::new(cfg, num_envs)?)),
+            Backend::Gpu => anyhow::bail!("{}", gpu_refusal(cfg)),
+        };
+    }
     match backend {
         Backend::Cpu => Ok(Box::new(CpuBackend::new(CpuEnv::new(cfg, num_envs)?))),
         Backend::Gpu => make_gpu_env(cfg, num_envs),
@@ -179,6 +223,16 @@ impl BatchedEnv for CpuBackend {
         let t = pd.tensions(self.env.states(), &prm);
         self.env.step(Input::Tensions(&t))
     }
+}
+
+/// Why the gpu backend cannot run this robot (its kernels are the paper robot's, 2 cables in the
+/// plane; issue 27 item 2's WGSL for m cables and 3-D is not written yet).
+pub fn gpu_refusal(cfg: &Config) -> String {
+    format!(
+        "the gpu backend runs the 2-cable planar robot (t_min = 0) only; this robot has {} cables in {} dimensions: use the cpu backend",
+        cfg.robot.cables(),
+        cfg.robot.dim()
+    )
 }
 
 fn make_gpu_env(cfg: &Config, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {

@@ -97,34 +97,35 @@ pub struct EnvFile {
 
 impl EnvFile {
     pub fn save(&self, path: &Path) -> Result<()> {
-        use crate::env::OBS_DIM;
         use crate::io::tensorfile::TensorFileWriter;
         let s = &self.snapshot;
         let n = s.step.len();
+        // Widths per environment: 8 state floats and 8 observations for the paper's robot.
+        let (sw, od) = (s.state.len() / n.max(1), self.obs.len() / n.max(1));
         let mut w = TensorFileWriter::default();
-        w.f64_slice("state", &[n, 8], &s.state);
+        w.f64_slice("state", &[n, sw], &s.state);
         w.u32s("step", &s.step);
         w.u32s("episode", &s.episode);
         w.u32s("seed", &[s.seed as u32, (s.seed >> 32) as u32]);
-        w.f32_slice("obs", &[n, OBS_DIM], &self.obs);
+        w.f32_slice("obs", &[n, od], &self.obs);
         w.f64_slice("episode_return", &[n], &self.episode_returns);
         w.write(path, None)
     }
 
-    /// Reads a file of `n` environments (the run's `train.num_envs`).
-    pub fn load(path: &Path, n: usize) -> Result<Self> {
-        use crate::env::OBS_DIM;
+    /// Reads a file of `n` environments (the run's `train.num_envs`) of `state_width` snapshot
+    /// floats and `obs_dim` observations each (the run's env says which).
+    pub fn load(path: &Path, n: usize, state_width: usize, obs_dim: usize) -> Result<Self> {
         let f = crate::io::tensorfile::TensorFile::read(path)?;
         let seed = f.u32s("seed", 2)?;
         let step = f.u32s("step", n).with_context(|| format!("{} must hold the run's {n} environments", path.display()))?;
         Ok(Self {
             snapshot: crate::env::EnvSnapshot {
                 seed: seed[0] as u64 | ((seed[1] as u64) << 32),
-                state: f.f64_vec("state", &[n, 8])?,
+                state: f.f64_vec("state", &[n, state_width])?,
                 step,
                 episode: f.u32s("episode", n)?,
             },
-            obs: f.f32_vec("obs", &[n, OBS_DIM])?,
+            obs: f.f32_vec("obs", &[n, obs_dim])?,
             episode_returns: f.f64_vec("episode_return", &[n])?,
         })
     }

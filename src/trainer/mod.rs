@@ -17,7 +17,7 @@ use run_loop::{Evaluation, LoopParts, TrainLoop};
 pub use state::StageTimes;
 
 use crate::config::{Algorithm, Config};
-use crate::env::{self, BatchedEnv, Input, ACT_DIM, FLAG_TERMINATED, OBS_DIM};
+use crate::env::{self, BatchedEnv, Input, FLAG_TERMINATED};
 use crate::eval::EvalReport;
 use crate::io::write_atomic;
 use crate::metrics::{MetricsLog, MetricsRow};
@@ -139,11 +139,12 @@ impl Trainer {
         let mut env = env::make_env(&train_env_config(&cfg), cfg.train.backend, n)?;
         let evals = Evaluation::new(&cfg)?;
         let (n_step, gamma) = (cfg.sac.n_step, cfg.sac.gamma);
+        let (od, ad) = (env.obs_dim(), env.act_dim());
         let (st, mut learner, replay, obs, ep_returns, nstep) = match &state {
             RunState::Fresh => {
                 let obs = env.reset(seed)?;
-                let learner = Learner::new(OBS_DIM, ACT_DIM, &cfg.sac, &device, seed)?;
-                let replay = ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, seed ^ REPLAY_SEED_SALT)?;
+                let learner = Learner::new(od, ad, &cfg.sac, &device, seed)?;
+                let replay = ReplayBuffer::new(cfg.train.buffer_size, od, ad, &device, seed ^ REPLAY_SEED_SALT)?;
                 (TrainerState::fresh(&cfg), learner, replay, obs, vec![0.0; n], NStepWindow::new(n_step, gamma, n)?)
             }
             RunState::Checkpoint(ckpt) => {
@@ -155,9 +156,10 @@ impl Trainer {
                 } else {
                     // Saved without it (train.checkpoint_replay = false): a fresh buffer, not exact.
                     let s = seed ^ REPLAY_SEED_SALT ^ st.env_steps;
-                    ReplayBuffer::new(cfg.train.buffer_size, OBS_DIM, ACT_DIM, &device, s)?
+                    ReplayBuffer::new(cfg.train.buffer_size, od, ad, &device, s)?
                 };
-                let ef = EnvFile::load(&ckpt.join("env.safetensors"), n)?;
+                let state_width = env.snapshot()?.state.len() / n.max(1);
+                let ef = EnvFile::load(&ckpt.join("env.safetensors"), n, state_width, od)?;
                 env.restore(&ef.snapshot)?;
                 let nstep = checkpoint::load_nstep(ckpt, n_step, gamma, n)?;
                 (st, learner, replay, ef.obs, ef.episode_returns, nstep)
@@ -210,11 +212,12 @@ impl TrainLoop for Trainer {
     fn iterate(&mut self) -> Result<()> {
         let n = self.cfg.train.num_envs;
         let tc = &self.cfg.train;
+        let (od, ad) = (self.env.obs_dim(), self.env.act_dim());
         let t0 = Instant::now();
         let actions: Vec<f32> = if self.st.env_steps < tc.learning_starts {
-            (0..n * ACT_DIM).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect()
+            (0..n * ad).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect()
         } else {
-            let obs = Tensor::from_slice(&self.obs, (n, OBS_DIM), &self.device)?;
+            let obs = Tensor::from_slice(&self.obs, (n, od), &self.device)?;
             let a = self.learner.act(&obs, false)?;
             a.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?
         };
@@ -231,7 +234,7 @@ impl TrainLoop for Trainer {
             self.st.interval.reward_sum += out.reward[i] as f64;
             self.st.interval.error_sum += out.error[i] as f64;
             if out.done(i) {
-                next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&out.final_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                next_obs[i * od..(i + 1) * od].copy_from_slice(&out.final_obs[i * od..(i + 1) * od]);
                 terminated[i] = out.flags[i] & FLAG_TERMINATED != 0;
                 done[i] = true;
                 self.st.interval.return_sum += self.ep_returns[i];

@@ -145,6 +145,9 @@ impl GpuEnv {
 
     /// On a given context (tests hand in their own).
     pub fn with_context(ctx: Arc<GpuContext>, cfg: &Config, num_envs: usize, opts: GpuEnvOptions) -> Result<Self> {
+        if !cfg.robot.is_planar_two_cable() {
+            bail!("{}", crate::env::gpu_refusal(cfg));
+        }
         let adapter = ctx.adapter_name();
         if num_envs == 0 {
             bail!("num_envs must be at least 1");

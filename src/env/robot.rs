@@ -1,0 +1,485 @@
+//! The f64 reference of any point-mass cable robot: d = 2 (a vertical plane) or 3 dimensions,
+//! m = 2..8 cables, per-cable limits [t_min, t_hi], the tensions distributed by
+//! `allocation::allocate` wherever a force is commanded (m > d: many tension sets give it).
+//!
+//! The paper's robot (2 cables in the plane, t_min = 0) keeps its own exact code path,
+//! `dynamics.rs` with its 2x2 solve and `control::box_lsq_tensions`, which every shipped paper
+//! config runs bit for bit as before; this module is the same equations, function for function,
+//! on 3-vectors (z = 0 and zero-length third components in the plane) and m cables.
+//! `tests/robots.rs` holds the two together on the paper's robot (the absolute action's states
+//! equal to the last bit, the allocating actions within 1e-9 N).
+//!
+//! The state carries a reference (`target`, `target_v`): today a point at rest (`target_v` = 0);
+//! a path sets both per step, and the PD law already reads `target_v` as its velocity reference.
+use super::allocation::{self, Allocation, Limits, Structure, MAX_M};
+use super::control::{min_jerk, PdGains};
+use super::dynamics::{self, Params, MIN_CABLE_LENGTH};
+use super::rng::draw_unit;
+use crate::config::{ActionMode, Box2, Config, ControlConfig, Integrator, Observation, Reference, Workspace};
+use nalgebra::Vector3;
+
+pub type V3 = Vector3<f64>;
+
+/// Tensions of up to `MAX_M` cables (N); entries past m are 0.
+pub type Tensions = [f64; MAX_M];
+
+/// An axis-aligned box in 3-D (a planar box has z = [0, 0]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Box3 {
+    pub lo: V3,
+    pub hi: V3,
+}
+
+impl Box3 {
+    pub fn from_config(b: &Box2) -> Self {
+        let z = b.z.unwrap_or([0.0, 0.0]);
+        Self { lo: V3::new(b.x[0], b.y[0], z[0]), hi: V3::new(b.x[1], b.y[1], z[1]) }
+    }
+    pub fn centre(&self) -> V3 {
+        (self.lo + self.hi) * 0.5
+    }
+}
+
+/// One robot and task, flattened from `Config`: the task's constants (`base`, shared with the
+/// paper path) and the robot's geometry and limits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Robot {
+    pub base: Params,
+    /// d: 2 or 3.
+    pub dim: usize,
+    /// m: 2..=8.
+    pub cables: usize,
+    pub anchors: [V3; MAX_M],
+    pub gravity: V3,
+    pub limits: Limits,
+    /// Per cable: t_min and the mapping's largest tension.
+    pub t_lo: Tensions,
+    pub t_hi: Tensions,
+    pub start_box: Box3,
+    pub target_box: Box3,
+    /// The workspace's box (`task.walls`, or `task.free_box` for the free workspace).
+    pub walls: Box3,
+}
+
+impl Robot {
+    /// The robot of a validated config.
+    pub fn from_config(cfg: &Config) -> anyhow::Result<Self> {
+        let r = &cfg.robot;
+        let (dim, cables) = (r.dim(), r.cables());
+        anyhow::ensure!((2..=3).contains(&dim) && (2..=MAX_M).contains(&cables), "robot: d = {dim}, m = {cables} (validate the config first)");
+        let base = Params::from_config(cfg);
+        let mut anchors = [V3::zeros(); MAX_M];
+        let (mut t_lo, mut t_hi) = ([0.0; MAX_M], [0.0; MAX_M]);
+        for j in 0..cables {
+            anchors[j] = V3::from(r.anchor3(j));
+            t_lo[j] = r.t_min.get(j);
+            t_hi[j] = r.t_hi_of(j);
+        }
+        let limits = Limits::new(&t_lo[..cables], &t_hi[..cables])?;
+        let walls = match cfg.task.workspace {
+            Workspace::Free => &cfg.task.free_box,
+            Workspace::Walls | Workspace::Terminate => &cfg.task.walls,
+        };
+        Ok(Self {
+            base,
+            dim,
+            cables,
+            anchors,
+            gravity: V3::from(r.gravity3()),
+            limits,
+            t_lo,
+            t_hi,
+            start_box: Box3::from_config(&cfg.task.start_box),
+            target_box: Box3::from_config(&cfg.task.target_box),
+            walls: Box3::from_config(walls),
+        })
+    }
+
+    /// Observation floats: [p, v, a, p_d], d each.
+    pub fn obs_dim(&self) -> usize {
+        4 * self.dim
+    }
+
+    /// Action floats: one per cable, or d for `pd_accel_residual` (an acceleration correction).
+    pub fn act_dim(&self) -> usize {
+        match self.base.action {
+            ActionMode::PdAccelResidual => self.dim,
+            _ => self.cables,
+        }
+    }
+
+    /// Half of each cable's range (the residual actions' unit, as `t_scale` is the paper's).
+    pub fn t_half(&self, j: usize) -> f64 {
+        0.5 * (self.t_hi[j] - self.t_lo[j])
+    }
+}
+
+/// One robot's state between steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RState {
+    pub p: V3,
+    pub v: V3,
+    /// Acceleration under the tensions last applied (g after a reset).
+    pub a: V3,
+    /// The reference position (the target point today).
+    pub target: V3,
+    /// The reference velocity (0 for a point target).
+    pub target_v: V3,
+    /// Where the episode began (the quintic PD reference's start).
+    pub start: V3,
+    /// Tensions of the step before (0 after a reset): the rate penalty's `t'`.
+    pub t_prev: Tensions,
+    pub step: u32,
+    pub episode: u32,
+}
+
+/// What one step reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RStepResult {
+    pub reward: f64,
+    pub error: f64,
+    pub tension: Tensions,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub invalid_action: bool,
+    /// The commanded force had no tension set in the limits (the nearest force was applied).
+    pub infeasible: bool,
+}
+
+/// Unit vectors from the mass toward each anchor (zero for a cable of zero length).
+pub fn cable_units(p: V3, r: &Robot) -> [V3; MAX_M] {
+    let mut e = [V3::zeros(); MAX_M];
+    for j in 0..r.cables {
+        let d = r.anchors[j] - p;
+        let len = d.norm();
+        if len > MIN_CABLE_LENGTH {
+            e[j] = d / len;
+        }
+    }
+    e
+}
+
+/// Forward dynamics: p'' = (1/m) sum_j e_j t_j + g.
+pub fn acceleration(p: V3, t: &Tensions, r: &Robot) -> V3 {
+    let e = cable_units(p, r);
+    let mut f = e[0] * t[0];
+    for j in 1..r.cables {
+        f += e[j] * t[j];
+    }
+    f / r.base.mass + r.gravity
+}
+
+/// The structure matrix at p: column j is e_j (d rows).
+pub fn structure(p: V3, r: &Robot) -> Structure {
+    let e = cable_units(p, r);
+    let cols: Vec<&[f64]> = (0..r.cables).map(|j| &e[j].as_slice()[..r.dim]).collect();
+    Structure::from_columns(&cols).expect("2..=8 columns of 2 or 3 rows")
+}
+
+/// The tensions in the limits that give force `f` at `p` (closest to the middle of the
+/// ranges), or the nearest force the limits allow, flagged infeasible.
+pub fn allocate_force(p: V3, f: V3, r: &Robot) -> Allocation {
+    allocation::allocate(&structure(p, r), &allocation::wrench(&f.as_slice()[..r.dim]), &r.limits)
+}
+
+/// The force the cables must supply for acceleration `a_d`: m (a_d - g).
+pub fn required_force(a_d: V3, r: &Robot) -> V3 {
+    (a_d - r.gravity) * r.base.mass
+}
+
+/// Can the mass be held at rest at p with tensions in [t_min, t_hi - margin (t_hi - t_min)]?
+/// Decided by the allocation every step uses.
+pub fn holdable(p: V3, r: &Robot, margin: f64) -> bool {
+    let f = -r.gravity * r.base.mass;
+    allocation::holdable(&structure(p, r), &allocation::wrench(&f.as_slice()[..r.dim]), &r.limits.with_margin(margin))
+}
+
+/// Gravity-compensating tensions at p (the residual action's base): the allocation of -m g.
+pub fn compensating_tensions(p: V3, r: &Robot) -> Allocation {
+    allocate_force(p, -r.gravity * r.base.mass, r)
+}
+
+/// Eq. 10 per cable, for a sanitized action: t_min + (t_hi - t_min) (a + 1) / 2.
+pub fn tension_from_action(a: f64, j: usize, r: &Robot) -> f64 {
+    r.t_lo[j] + r.t_half(j) * (a + 1.0)
+}
+
+pub fn euler_step(p: V3, v: V3, t: &Tensions, r: &Robot) -> (V3, V3) {
+    let a = acceleration(p, t, r);
+    let dt = r.base.dt;
+    (p + v * dt + a * (0.5 * dt * dt), v + a * dt)
+}
+
+pub fn rk4_step(p: V3, v: V3, t: &Tensions, r: &Robot) -> (V3, V3) {
+    let h = r.base.dt;
+    let k1v = acceleration(p, t, r);
+    let k1p = v;
+    let k2v = acceleration(p + k1p * (0.5 * h), t, r);
+    let k2p = v + k1v * (0.5 * h);
+    let k3v = acceleration(p + k2p * (0.5 * h), t, r);
+    let k3p = v + k2v * (0.5 * h);
+    let k4v = acceleration(p + k3p * h, t, r);
+    let k4p = v + k3v * h;
+    (
+        p + (k1p + k2p * 2.0 + k3p * 2.0 + k4p) * (h / 6.0),
+        v + (k1v + k2v * 2.0 + k3v * 2.0 + k4v) * (h / 6.0),
+    )
+}
+
+pub fn integrate(p: V3, v: V3, t: &Tensions, r: &Robot) -> (V3, V3) {
+    match r.base.integrator {
+        Integrator::Euler => euler_step(p, v, t, r),
+        Integrator::Rk4 => rk4_step(p, v, t, r),
+    }
+}
+
+fn finite(x: V3) -> bool {
+    x.iter().all(|c| c.is_finite())
+}
+
+/// Is p outside the box in its d axes? (NaN counts as outside.)
+pub fn outside(p: V3, b: &Box3, dim: usize) -> bool {
+    !(0..dim).all(|k| p[k] >= b.lo[k] && p[k] <= b.hi[k])
+}
+
+/// Inelastic walls in d axes (`dynamics::apply_walls`); a non-finite state goes to the centre.
+pub fn apply_walls(p: V3, v: V3, b: &Box3, dim: usize) -> (V3, V3) {
+    if !(finite(p) && finite(v)) {
+        return (b.centre(), V3::zeros());
+    }
+    let (mut q, mut w) = (p, v);
+    for k in 0..dim {
+        if q[k] < b.lo[k] {
+            q[k] = b.lo[k];
+            w[k] = w[k].max(0.0);
+        } else if q[k] > b.hi[k] {
+            q[k] = b.hi[k];
+            w[k] = w[k].min(0.0);
+        }
+    }
+    (q, w)
+}
+
+/// `task.k_rate sum_j |t_j - t'_j|`.
+pub fn rate_penalty(s: &RState, t: &Tensions, r: &Robot) -> f64 {
+    if r.base.k_rate == 0.0 {
+        return 0.0;
+    }
+    r.base.k_rate * (0..r.cables).map(|j| (t[j] - s.t_prev[j]).abs()).sum::<f64>()
+}
+
+/// Total energy under constant tensions: 1/2 m |v|^2 - m g.p + sum_j t_j |a_j - p|.
+pub fn energy(p: V3, v: V3, t: &Tensions, r: &Robot) -> f64 {
+    let mut u = 0.5 * r.base.mass * v.norm_squared() - r.base.mass * r.gravity.dot(&p);
+    for j in 0..r.cables {
+        u += t[j] * (r.anchors[j] - p).norm();
+    }
+    u
+}
+
+/// The observation, 4d floats: [p, v, a, p_d] (`paper`) or [s (p_d - p), v, a / |g|, p_d].
+pub fn observation(s: &RState, r: &Robot, out: &mut [f64]) {
+    let d = r.dim;
+    let (first, acc) = match r.base.observation {
+        Observation::Paper => (s.p, s.a),
+        Observation::Relative => {
+            let g = r.gravity.norm().max(1e-12);
+            ((s.target - s.p) * r.base.obs_error_scale, s.a / g)
+        }
+    };
+    for k in 0..d {
+        out[k] = first[k];
+        out[d + k] = s.v[k];
+        out[2 * d + k] = acc[k];
+        out[3 * d + k] = s.target[k];
+    }
+}
+
+/// The PD reference at the state's time: the target at rest (`step`; a path's reference with
+/// its velocity), or the quintic from the episode's start.
+pub fn pd_reference(s: &RState, r: &Robot, ctrl: &ControlConfig) -> (V3, V3, V3) {
+    match ctrl.reference {
+        Reference::Step => (s.target, s.target_v, V3::zeros()),
+        Reference::Quintic => {
+            let dur = ctrl.reference_time;
+            let d = s.target - s.start;
+            if !(dur > 0.0) {
+                return (s.target, V3::zeros(), V3::zeros());
+            }
+            let (x, dx, ddx) = min_jerk(s.step as f64 * r.base.dt / dur);
+            (s.start + d * x, d * (dx / dur), d * (ddx / (dur * dur)))
+        }
+    }
+}
+
+/// a_d = a_ref + Kp (p_ref - p) + Kd (v_ref - v).
+pub fn desired_acceleration(s: &RState, p_ref: V3, v_ref: V3, a_ref: V3, g: &PdGains) -> V3 {
+    a_ref + (p_ref - s.p) * g.kp + (v_ref - s.v) * g.kd
+}
+
+/// The computed-tension PD controller's tensions (the allocation of m (a_d - g)).
+pub fn pd_tensions(s: &RState, r: &Robot, ctrl: &ControlConfig) -> Allocation {
+    let (p_ref, v_ref, a_ref) = pd_reference(s, r, ctrl);
+    let a_d = desired_acceleration(s, p_ref, v_ref, a_ref, &PdGains::from_config(ctrl));
+    allocate_force(s.p, required_force(a_d, r), r)
+}
+
+/// The `pd_*` actions' PD: the step reference toward the target with `task`'s gains.
+fn action_pd_acceleration(s: &RState, r: &Robot) -> V3 {
+    let g = PdGains { kp: r.base.pd_kp, kd: r.base.pd_kd };
+    desired_acceleration(s, s.target, s.target_v, V3::zeros(), &g)
+}
+
+/// The residual's fade near the target and at low speed (`action::residual_fade_factor`).
+pub fn residual_fade_factor(s: &RState, r: &Robot) -> f64 {
+    let fade = |x: f64, scale: f64| if scale > 0.0 { x / (x + scale) } else { 1.0 };
+    fade((s.target - s.p).norm(), r.base.residual_fade) * fade(s.v.norm(), r.base.residual_fade_speed)
+}
+
+/// Tensions for a sanitized normalized action (`action::tensions` for m cables), and whether
+/// the allocation it used (if any) was infeasible.
+pub fn tensions(action: &[f64], s: &RState, r: &Robot) -> (Tensions, bool) {
+    let fade = r.base.residual_scale * residual_fade_factor(s, r);
+    let around = |base: Allocation| {
+        let mut t = [0.0; MAX_M];
+        for j in 0..r.cables {
+            t[j] = (base.t[j] + fade * r.t_half(j) * action[j]).clamp(r.t_lo[j], r.t_hi[j]);
+        }
+        (t, !base.feasible)
+    };
+    match r.base.action {
+        ActionMode::Absolute => {
+            let mut t = [0.0; MAX_M];
+            for j in 0..r.cables {
+                t[j] = tension_from_action(action[j], j, r);
+            }
+            (t, false)
+        }
+        ActionMode::Residual => around(compensating_tensions(s.p, r)),
+        ActionMode::PdResidual => around(allocate_force(s.p, required_force(action_pd_acceleration(s, r), r), r)),
+        ActionMode::PdAccelResidual => {
+            // The acceleration this fraction of the mean half-range gives the mass.
+            let half = (0..r.cables).map(|j| r.t_half(j)).sum::<f64>() / r.cables as f64;
+            let k = fade * half / r.base.mass;
+            let mut a_d = action_pd_acceleration(s, r);
+            for i in 0..r.dim {
+                a_d[i] += k * action[i];
+            }
+            let al = allocate_force(s.p, required_force(a_d, r), r);
+            (al.t, !al.feasible)
+        }
+    }
+}
+
+/// integrate -> walls -> reward -> termination/truncation under tensions t (in the limits).
+pub fn advance(s: &mut RState, t: &Tensions, r: &Robot) -> RStepResult {
+    let b = &r.base;
+    let rate = rate_penalty(s, t, r);
+    let (p, v) = integrate(s.p, s.v, t, r);
+    let mut terminated = false;
+    let (p, v) = match b.workspace {
+        Workspace::Walls => apply_walls(p, v, &r.walls, r.dim),
+        Workspace::Terminate => {
+            if outside(p, &r.walls, r.dim) {
+                terminated = true;
+                apply_walls(p, v, &r.walls, r.dim)
+            } else {
+                (p, v)
+            }
+        }
+        Workspace::Free => {
+            if !(finite(p) && finite(v)) {
+                terminated = true;
+                (s.p, s.v)
+            } else {
+                terminated = outside(p, &r.walls, r.dim);
+                (p, v)
+            }
+        }
+    };
+    s.p = p;
+    s.v = v;
+    s.a = acceleration(p, t, r);
+    s.t_prev = *t;
+    s.step += 1;
+    let error = (s.target - p).norm();
+    let mut reward = dynamics::reward(error, b) - rate;
+    if terminated {
+        reward -= b.terminate_penalty;
+    }
+    RStepResult {
+        reward,
+        error,
+        tension: *t,
+        terminated,
+        truncated: !terminated && s.step >= b.episode_steps,
+        invalid_action: false,
+        infeasible: false,
+    }
+}
+
+/// action -> tensions -> advance. No reset here.
+pub fn step(s: &mut RState, action: &[f64], r: &Robot) -> RStepResult {
+    let mut a = [0.0; MAX_M];
+    let mut bad = false;
+    for (i, x) in action.iter().enumerate().take(r.act_dim()) {
+        let (v, b) = dynamics::sanitize_action(*x);
+        a[i] = v;
+        bad |= b;
+    }
+    let (t, infeasible) = tensions(&a[..r.act_dim()], s, r);
+    let mut out = advance(s, &t, r);
+    out.invalid_action = bad;
+    out.infeasible = infeasible;
+    out
+}
+
+/// A step driven by tensions in newtons, each clamped to its cable's limits (NaN: t_min, flagged).
+pub fn step_tensions(s: &mut RState, tension: &[f64], r: &Robot) -> RStepResult {
+    let mut t = [0.0; MAX_M];
+    let mut bad = false;
+    for j in 0..r.cables {
+        if tension[j].is_nan() {
+            t[j] = r.t_lo[j];
+            bad = true;
+        } else {
+            t[j] = tension[j].clamp(r.t_lo[j], r.t_hi[j]);
+        }
+    }
+    let mut out = advance(s, &t, r);
+    out.invalid_action = bad;
+    out
+}
+
+/// Draw index of axis k of the start (target: `+ 2`): 0, 1 for x, y as in `rng::sample_pair`
+/// (the planar draws unchanged), 4 (start z) and 5 (target z) for a spatial robot.
+fn draw_index(axis: usize, target: bool) -> u32 {
+    match axis {
+        0 | 1 => axis as u32 + 2 * target as u32,
+        _ => 4 + target as u32,
+    }
+}
+
+/// Start and target of an episode, uniform in their boxes (`rng::sample_pair` in d axes).
+pub fn sample_pair(seed: u64, env: u32, episode: u32, r: &Robot) -> (V3, V3) {
+    let mut out = [V3::zeros(), V3::zeros()];
+    for (i, b) in [&r.start_box, &r.target_box].into_iter().enumerate() {
+        for k in 0..r.dim {
+            let u = draw_unit(seed, env, episode, draw_index(k, i == 1));
+            out[i][k] = b.lo[k] + u * (b.hi[k] - b.lo[k]);
+        }
+    }
+    (out[0], out[1])
+}
+
+/// A state at rest at `start` (clamped onto the walls) heading for `target`, zero tension.
+pub fn start_state(start: V3, target: V3, episode: u32, r: &Robot) -> RState {
+    let (p, v) = apply_walls(start, V3::zeros(), &r.walls, r.dim);
+    RState { p, v, a: r.gravity, target, target_v: V3::zeros(), start: p, t_prev: [0.0; MAX_M], step: 0, episode }
+}
+
+/// The state at the beginning of `episode` (`rng::reset_state`).
+pub fn reset_state(seed: u64, env: u32, episode: u32, r: &Robot) -> RState {
+    let (start, target) = sample_pair(seed, env, episode, r);
+    start_state(start, target, episode, r)
+}

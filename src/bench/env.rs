@@ -21,7 +21,8 @@
 use crate::config::{Backend, Config, Integrator};
 use crate::env::dynamics::{EnvState, Params};
 use crate::env::gpu::{GpuEnv, GpuEnvOptions, GpuEnvState};
-use crate::env::{rng, BatchedEnv, CpuEnv, Input, ACT_DIM};
+use crate::env::robot::{self, RState, Robot};
+use crate::env::{rng, BatchedEnv, CpuEnv, Input, RobotEnv, ACT_DIM};
 use crate::gpu::GpuContext;
 use std::sync::Arc;
 use anyhow::{Context as _, Result};
@@ -90,9 +91,9 @@ impl BenchRow {
 }
 
 /// Fixed random actions in [-1, 1] for `n` environments.
-fn bench_actions(n: usize) -> Vec<f32> {
+fn bench_actions(n: usize, act_dim: usize) -> Vec<f32> {
     let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(0x5EED);
-    (0..n * ACT_DIM).map(|_| r.random_range(-1.0f32..1.0)).collect()
+    (0..n * act_dim).map(|_| r.random_range(-1.0f32..1.0)).collect()
 }
 
 /// On-CPU seconds of every thread of this process, by thread id (Linux).
@@ -158,7 +159,7 @@ fn rates(n: usize, steps: u32, (wall, est): (f64, Option<f64>)) -> (f64, Option<
 /// Time `steps` full steps of `env`: (wall rate, idle-estimate rate).
 fn time_full(env: &mut dyn BatchedEnv, steps: u32) -> Result<(f64, Option<f64>)> {
     let n = env.num_envs();
-    let actions = bench_actions(n);
+    let actions = bench_actions(n, env.act_dim());
     env.reset(0)?;
     for _ in 0..warmup(steps) {
         env.step(Input::Actions(&actions))?;
@@ -185,10 +186,46 @@ pub fn cpu_step_loop(states: &mut [EnvState], actions: &[f32], seed: u64, prm: &
     total
 }
 
+/// The cpu kernel of any robot (`env/robot.rs`): its step loop without outputs (one thread).
+pub fn robot_step_loop(states: &mut [RState], actions: &[f32], seed: u64, r: &Robot) -> f64 {
+    let w = r.act_dim();
+    let mut a = [0.0f64; 8];
+    let mut total = 0.0;
+    for (i, s) in states.iter_mut().enumerate() {
+        for k in 0..w {
+            a[k] = actions[w * i + k] as f64;
+        }
+        let res = robot::step(s, &a[..w], r);
+        total += res.reward;
+        if res.terminated || res.truncated {
+            *s = robot::reset_state(seed, i as u32, s.episode + 1, r);
+        }
+    }
+    total
+}
+
+fn time_robot_kernel(cfg: &Config, n: usize, steps: u32) -> Result<(f64, Option<f64>)> {
+    let r = Robot::from_config(cfg)?;
+    let mut states: Vec<RState> = (0..n as u32).map(|i| robot::reset_state(0, i, 0, &r)).collect();
+    let actions = bench_actions(n, r.act_dim());
+    let mut sink = 0.0;
+    for _ in 0..warmup(steps) {
+        sink += robot_step_loop(&mut states, &actions, 0, &r);
+    }
+    let t = timed(|| {
+        for _ in 0..steps {
+            sink += robot_step_loop(&mut states, &actions, 0, &r);
+        }
+        Ok(())
+    })?;
+    std::hint::black_box(sink);
+    Ok(rates(n, steps, t))
+}
+
 fn time_cpu_kernel(cfg: &Config, n: usize, steps: u32) -> Result<(f64, Option<f64>)> {
     let prm = Params::from_config(cfg);
     let mut states: Vec<EnvState> = (0..n as u32).map(|i| rng::reset_state(0, i, 0, &prm)).collect();
-    let actions = bench_actions(n);
+    let actions = bench_actions(n, ACT_DIM);
     let mut sink = 0.0;
     for _ in 0..warmup(steps) {
         sink += cpu_step_loop(&mut states, &actions, 0, &prm);
@@ -258,12 +295,20 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
     let steps = steps.max(1);
     match backend {
         Backend::Cpu => {
-            let mut env = CpuEnv::new(&cfg, envs)?;
-            let full = time_full(&mut env, steps)?;
-            let kernel = time_cpu_kernel(&cfg, envs, steps)?;
+            let planar2 = cfg.robot.is_planar_two_cable();
+            let (full, kernel) = if planar2 {
+                (time_full(&mut CpuEnv::new(&cfg, envs)?, steps)?, time_cpu_kernel(&cfg, envs, steps)?)
+            } else {
+                (time_full(&mut RobotEnv::new(&cfg, envs)?, steps)?, time_robot_kernel(&cfg, envs, steps)?)
+            };
+            let adapter = if planar2 {
+                "cpu (f64 reference, 1 thread)".to_string()
+            } else {
+                format!("cpu (f64 reference, 1 thread, {}-D, {} cables)", cfg.robot.dim(), cfg.robot.cables())
+            };
             Ok(BenchRow {
                 backend,
-                adapter: "cpu (f64 reference, 1 thread)".into(),
+                adapter,
                 integrator,
                 envs,
                 steps,

@@ -36,7 +36,7 @@ struct ActiveSet {
 
 struct Phase1 {
     t: array<f32, 8>,
-    set: ActiveSet,
+    aset: ActiveSet,
     iters: u32,
     converged: bool,
 }
@@ -87,7 +87,7 @@ fn lstsq(cols_in: array<array<f32, 8>, 8>, ncols: u32, mask: u32, rows: u32, b: 
         }
         var v = cols[j];
         let norm0 = sqrt(dot8(v, v, rows));
-        for (var pass = 0u; pass < 2u; pass++) {
+        for (var sweep = 0u; sweep < 2u; sweep++) {
             for (var i = 0u; i < j; i++) {
                 if (bit(kept, i)) {
                     let r = dot8(q[i], v, rows);
@@ -187,7 +187,7 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
     var cols = alloc_columns(pr);
     let scale = force_scale(pr);
     var t = p.t_min;
-    var set = ActiveSet(0u, 0u);
+    var aset = ActiveSet(0u, 0u);
     var inner = false;
     var entered = ALLOC_M;
     var from_upper = false;
@@ -206,9 +206,9 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
             for (var j = 0u; j < ALLOC_M; j++) {
                 let movable = p.t_max[j] > p.t_min[j];
                 let w = dot8(cols[j], r, ALLOC_N);
-                let v = select(w, -w, bit(set.upper, j));
+                let v = select(w, -w, bit(aset.upper, j));
                 let tol = ALLOC_KKT_TOL * sqrt(dot8(cols[j], cols[j], ALLOC_N)) * scale;
-                if (!bit(set.free, j) && movable && v > tol && v > best) {
+                if (!bit(aset.free, j) && movable && v > tol && v > best) {
                     best = v;
                     entered = j;
                 }
@@ -217,14 +217,14 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
                 converged = true;
                 break;
             }
-            from_upper = bit(set.upper, entered);
-            set.free |= 1u << entered;
-            set.upper &= ~(1u << entered);
+            from_upper = bit(aset.upper, entered);
+            aset.free |= 1u << entered;
+            aset.upper &= ~(1u << entered);
         }
-        var d = lstsq(cols, ALLOC_M, set.free, ALLOC_N, r).x;
+        var d = lstsq(cols, ALLOC_M, aset.free, ALLOC_N, r).x;
         if (entered < ALLOC_M && select(d[entered] <= 0.0, d[entered] >= 0.0, from_upper)) {
-            set.free &= ~(1u << entered);
-            set.upper |= select(0u, 1u, from_upper) << entered;
+            aset.free &= ~(1u << entered);
+            aset.upper |= select(0u, 1u, from_upper) << entered;
             converged = true;
             break;
         }
@@ -233,7 +233,7 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
         var block = ALLOC_M;
         var block_up = false;
         for (var j = 0u; j < ALLOC_M; j++) {
-            if (!bit(set.free, j)) {
+            if (!bit(aset.free, j)) {
                 continue;
             }
             let z = t[j] + d[j];
@@ -249,23 +249,23 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
             }
         }
         for (var j = 0u; j < ALLOC_M; j++) {
-            if (bit(set.free, j)) {
+            if (bit(aset.free, j)) {
                 t[j] = clamp(t[j] + alpha * d[j], p.t_min[j], p.t_max[j]);
             }
         }
         inner = block < ALLOC_M;
         if (inner) {
             for (var j = 0u; j < ALLOC_M; j++) {
-                if (bit(set.free, j) && (j == block || t[j] <= p.t_min[j] || t[j] >= p.t_max[j])) {
+                if (bit(aset.free, j) && (j == block || t[j] <= p.t_min[j] || t[j] >= p.t_max[j])) {
                     let up = select(t[j] >= p.t_max[j], block_up, j == block);
                     t[j] = select(p.t_min[j], p.t_max[j], up);
-                    set.free &= ~(1u << j);
-                    set.upper = (set.upper & ~(1u << j)) | (select(0u, 1u, up) << j);
+                    aset.free &= ~(1u << j);
+                    aset.upper = (aset.upper & ~(1u << j)) | (select(0u, 1u, up) << j);
                 }
             }
         }
     }
-    return Phase1(t, set, iters, converged);
+    return Phase1(t, aset, iters, converged);
 }
 
 // Phase 2: the primal active set towards t_mid keeping A t = f (`min_norm_tensions`).
@@ -279,7 +279,7 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
     }
     tscale += 1.0;
     var t = t0;
-    var set = set0;
+    var aset = set0;
     var entered = ALLOC_M;
     var from_upper = false;
     var converged = false;
@@ -289,7 +289,7 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
         var rows: array<array<f32, 8>, 8>;
         var g: array<f32, 8>;
         for (var j = 0u; j < ALLOC_M; j++) {
-            if (bit(set.free, j)) {
+            if (bit(aset.free, j)) {
                 for (var k = 0u; k < ALLOC_N; k++) {
                     rows[k][j] = p.a[k][j];
                 }
@@ -311,9 +311,9 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
                 for (var k = 0u; k < ALLOC_N; k++) {
                     s -= p.a[k][j] * y[k];
                 }
-                let v = select(s - p.t_min[j], p.t_max[j] - s, bit(set.upper, j));
+                let v = select(s - p.t_min[j], p.t_max[j] - s, bit(aset.upper, j));
                 let movable = p.t_max[j] > p.t_min[j];
-                if (!bit(set.free, j) && movable && v > ALLOC_KKT_TOL * tscale && v > best) {
+                if (!bit(aset.free, j) && movable && v > ALLOC_KKT_TOL * tscale && v > best) {
                     best = v;
                     entered = j;
                 }
@@ -322,9 +322,9 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
                 converged = true;
                 break;
             }
-            from_upper = bit(set.upper, entered);
-            set.free |= 1u << entered;
-            set.upper &= ~(1u << entered);
+            from_upper = bit(aset.upper, entered);
+            aset.free |= 1u << entered;
+            aset.upper &= ~(1u << entered);
             continue;
         }
         if (entered < ALLOC_M && select(step[entered] <= 0.0, step[entered] >= 0.0, from_upper)) {
@@ -335,7 +335,7 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
         var alpha = 1.0;
         var block = ALLOC_M;
         for (var j = 0u; j < ALLOC_M; j++) {
-            if (bit(set.free, j) && step[j] != 0.0) {
+            if (bit(aset.free, j) && step[j] != 0.0) {
                 let bound = select(p.t_max[j], p.t_min[j], step[j] < 0.0);
                 let ratio = clamp((bound - t[j]) / step[j], 0.0, 1.0);
                 if (ratio < alpha) {
@@ -345,15 +345,15 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
             }
         }
         for (var j = 0u; j < ALLOC_M; j++) {
-            if (bit(set.free, j)) {
+            if (bit(aset.free, j)) {
                 t[j] = clamp(t[j] + alpha * step[j], p.t_min[j], p.t_max[j]);
             }
         }
         if (block < ALLOC_M) {
             let up = step[block] > 0.0;
             t[block] = select(p.t_min[block], p.t_max[block], up);
-            set.free &= ~(1u << block);
-            set.upper = (set.upper & ~(1u << block)) | (select(0u, 1u, up) << block);
+            aset.free &= ~(1u << block);
+            aset.upper = (aset.upper & ~(1u << block)) | (select(0u, 1u, up) << block);
         }
     }
     return Phase2(t, iters, converged);
@@ -368,6 +368,6 @@ fn allocate(pr: AllocProblem) -> Allocation {
     if (!(r1 <= ALLOC_FEAS_TOL * force_scale(pr))) {
         return Allocation(p1.t, false, r1, vec2u(p1.iters, 0u), p1.converged);
     }
-    let p2 = min_norm_tensions(pr, p1.t, p1.set);
+    let p2 = min_norm_tensions(pr, p1.t, p1.aset);
     return Allocation(p2.t, true, alloc_residual(pr, p2.t), vec2u(p1.iters, p2.iters), p1.converged && p2.converged);
 }

@@ -260,7 +260,7 @@ pub fn lstsq(cols: &[[f64; MAX_M]; MAX_M], ncols: usize, mask: u32, rows: usize,
         }
         let mut v = cols[j];
         let norm0 = dot(&v, &v, rows).sqrt();
-        for _pass in 0..2 {
+        for _sweep in 0..2 {
             for i in 0..j {
                 if (kept >> i) & 1 == 1 {
                     let r = dot(&q[i], &v, rows);
@@ -341,7 +341,7 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
     let cols = columns_of(a);
     let scale = force_scale(a, f, lim);
     let mut t = lim.t_min;
-    let mut set = ActiveSet::default();
+    let mut aset = ActiveSet::default();
     // `inner`: stepping back after a bound was crossed (no new cable enters until a solve lands
     // inside the box). `entered`: the cable freed at this iteration (m: none) and where from.
     let mut inner = false;
@@ -363,10 +363,10 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
             for j in 0..m {
                 let movable = lim.t_max[j] > lim.t_min[j];
                 let w = dot(&cols[j], &r, n);
-                let up = (set.upper >> j) & 1 == 1;
+                let up = (aset.upper >> j) & 1 == 1;
                 let v = if up { -w } else { w };
                 let tol = KKT_TOL * a.column_norm(j) * scale;
-                if (set.free >> j) & 1 == 0 && movable && v > tol && v > best {
+                if (aset.free >> j) & 1 == 0 && movable && v > tol && v > best {
                     best = v;
                     entered = j;
                 }
@@ -375,16 +375,16 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
                 converged = true;
                 break;
             }
-            from_upper = (set.upper >> entered) & 1 == 1;
-            set.free |= 1 << entered;
-            set.upper &= !(1 << entered);
+            from_upper = (aset.upper >> entered) & 1 == 1;
+            aset.free |= 1 << entered;
+            aset.upper &= !(1 << entered);
         }
-        let d = lstsq(&cols, m, set.free, n, &r).x;
+        let d = lstsq(&cols, m, aset.free, n, &r).x;
         // The cable just freed must move inward; if it does not, its gradient was roundoff and
         // the current point is optimal (in exact arithmetic this cannot happen).
         if entered < m && (if from_upper { d[entered] >= 0.0 } else { d[entered] <= 0.0 }) {
-            set.free &= !(1 << entered);
-            set.upper |= (from_upper as u32) << entered;
+            aset.free &= !(1 << entered);
+            aset.upper |= (from_upper as u32) << entered;
             converged = true;
             break;
         }
@@ -394,7 +394,7 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
         let mut block = m;
         let mut block_up = false;
         for j in 0..m {
-            if (set.free >> j) & 1 == 0 {
+            if (aset.free >> j) & 1 == 0 {
                 continue;
             }
             let z = t[j] + d[j];
@@ -410,7 +410,7 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
             }
         }
         for j in 0..m {
-            if (set.free >> j) & 1 == 1 {
+            if (aset.free >> j) & 1 == 1 {
                 t[j] = (t[j] + alpha * d[j]).clamp(lim.t_min[j], lim.t_max[j]);
             }
         }
@@ -418,16 +418,16 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
         if inner {
             // The blocking cable and any other free one now on a limit become bound, exactly on it.
             for j in 0..m {
-                if (set.free >> j) & 1 == 1 && (j == block || t[j] <= lim.t_min[j] || t[j] >= lim.t_max[j]) {
+                if (aset.free >> j) & 1 == 1 && (j == block || t[j] <= lim.t_min[j] || t[j] >= lim.t_max[j]) {
                     let up = if j == block { block_up } else { t[j] >= lim.t_max[j] };
                     t[j] = if up { lim.t_max[j] } else { lim.t_min[j] };
-                    set.free &= !(1 << j);
-                    set.upper = (set.upper & !(1 << j)) | ((up as u32) << j);
+                    aset.free &= !(1 << j);
+                    aset.upper = (aset.upper & !(1 << j)) | ((up as u32) << j);
                 }
             }
         }
     }
-    (t, set, iters, converged)
+    (t, aset, iters, converged)
 }
 
 /// Phase 2: from tensions `t` in the box with A t = f and their active set, the tensions of
@@ -437,7 +437,7 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
     let c = lim.mid();
     let tscale = 1.0 + (0..m).map(|j| lim.t_min[j].abs().max(lim.t_max[j].abs())).fold(0.0, f64::max);
     let mut t = *t0;
-    let mut set = set0;
+    let mut aset = set0;
     let mut entered = m;
     let mut from_upper = false;
     let mut converged = false;
@@ -448,7 +448,7 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
         let mut rows = [[0.0; MAX_M]; MAX_M];
         let mut g = [0.0; MAX_M];
         for j in 0..m {
-            if (set.free >> j) & 1 == 1 {
+            if (aset.free >> j) & 1 == 1 {
                 for k in 0..n {
                     rows[k][j] = a.a[k][j];
                 }
@@ -465,10 +465,10 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
             entered = m;
             for j in 0..m {
                 let s = c[j] - (0..n).map(|k| a.a[k][j] * ls.x[k]).sum::<f64>();
-                let up = (set.upper >> j) & 1 == 1;
+                let up = (aset.upper >> j) & 1 == 1;
                 let v = if up { lim.t_max[j] - s } else { s - lim.t_min[j] };
                 let movable = lim.t_max[j] > lim.t_min[j];
-                if (set.free >> j) & 1 == 0 && movable && v > KKT_TOL * tscale && v > best {
+                if (aset.free >> j) & 1 == 0 && movable && v > KKT_TOL * tscale && v > best {
                     best = v;
                     entered = j;
                 }
@@ -477,9 +477,9 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
                 converged = true;
                 break;
             }
-            from_upper = (set.upper >> entered) & 1 == 1;
-            set.free |= 1 << entered;
-            set.upper &= !(1 << entered);
+            from_upper = (aset.upper >> entered) & 1 == 1;
+            aset.free |= 1 << entered;
+            aset.upper &= !(1 << entered);
             continue;
         }
         // The cable just freed must move inward (else: roundoff, or a degenerate active set
@@ -492,7 +492,7 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
         let mut alpha = 1.0;
         let mut block = m;
         for j in 0..m {
-            if (set.free >> j) & 1 == 1 && p[j] != 0.0 {
+            if (aset.free >> j) & 1 == 1 && p[j] != 0.0 {
                 let bound = if p[j] < 0.0 { lim.t_min[j] } else { lim.t_max[j] };
                 let ratio = ((bound - t[j]) / p[j]).clamp(0.0, 1.0);
                 if ratio < alpha {
@@ -502,15 +502,15 @@ pub fn min_norm_tensions(a: &Structure, lim: &Limits, t0: &[f64; MAX_M], set0: A
             }
         }
         for j in 0..m {
-            if (set.free >> j) & 1 == 1 {
+            if (aset.free >> j) & 1 == 1 {
                 t[j] = (t[j] + alpha * p[j]).clamp(lim.t_min[j], lim.t_max[j]);
             }
         }
         if block < m {
             let up = p[block] > 0.0;
             t[block] = if up { lim.t_max[block] } else { lim.t_min[block] };
-            set.free &= !(1 << block);
-            set.upper = (set.upper & !(1 << block)) | ((up as u32) << block);
+            aset.free &= !(1 << block);
+            aset.upper = (aset.upper & !(1 << block)) | ((up as u32) << block);
         }
     }
     (t, iters, converged)
@@ -525,12 +525,12 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
     if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
         return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
     }
-    let (t1, set, it1, ok1) = bounded_least_squares(a, f, lim);
+    let (t1, aset, it1, ok1) = bounded_least_squares(a, f, lim);
     let r1 = a.residual(&t1, f);
     if !(r1 <= FEAS_TOL * force_scale(a, f, lim)) {
         return Allocation { t: t1, feasible: false, residual: r1, iterations: [it1, 0], converged: ok1 };
     }
-    let (t2, it2, ok2) = min_norm_tensions(a, lim, &t1, set);
+    let (t2, it2, ok2) = min_norm_tensions(a, lim, &t1, aset);
     Allocation { t: t2, feasible: true, residual: a.residual(&t2, f), iterations: [it1, it2], converged: ok1 && ok2 }
 }
 

@@ -3,7 +3,8 @@
 // and ALLOC_M (cables, <= 8); arrays are fixed at 8, loops run to those constants, every loop
 // has the stated bound (`iteration_bound`), and no condition depends on limits or other inputs
 // alone: a caller that reads the limits from a uniform keeps them out of `if`s (lavapipe, see
-// ARCHITECTURE.md), since each test here mixes them with per-robot values.
+// ARCHITECTURE.md), since each test here mixes them with per-robot values. (Hence `&`, not `&&`,
+// where `movable`, from the limits alone, is an operand: naga lowers `a && b` to `if (a)`.)
 // No bindings: a program that includes this file brings its own (tests/gpu_allocation.rs).
 
 override ALLOC_N: u32 = 2u;
@@ -208,7 +209,7 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
                 let w = dot8(cols[j], r, ALLOC_N);
                 let v = select(w, -w, bit(aset.upper, j));
                 let tol = ALLOC_KKT_TOL * sqrt(dot8(cols[j], cols[j], ALLOC_N)) * scale;
-                if (!bit(aset.free, j) && movable && v > tol && v > best) {
+                if (!bit(aset.free, j) & movable & (v > tol) & (v > best)) {
                     best = v;
                     entered = j;
                 }
@@ -313,7 +314,7 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
                 }
                 let v = select(s - p.t_min[j], p.t_max[j] - s, bit(aset.upper, j));
                 let movable = p.t_max[j] > p.t_min[j];
-                if (!bit(aset.free, j) && movable && v > ALLOC_KKT_TOL * tscale && v > best) {
+                if (!bit(aset.free, j) & movable & (v > ALLOC_KKT_TOL * tscale) & (v > best)) {
                     best = v;
                     entered = j;
                 }

@@ -8,7 +8,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use cspr::config::Config;
-use cspr::env::allocation::{allocate, holdable, iteration_bound, wrench, Allocation, Limits, Structure, MAX_N};
+use cspr::env::allocation::{allocate, holdable, improved_closed_form, iteration_bound, wrench, Allocation, Limits, Structure, MAX_N};
 use cspr::env::control::box_lsq_tensions;
 use cspr::env::dynamics::{cable_units, Params, V2};
 use rand::{Rng, SeedableRng};
@@ -289,4 +289,41 @@ fn degenerate_cases_give_finite_tensions_and_the_right_flag() {
     assert!(Limits::new(&[0.0, 0.0], &[1.0]).is_err());
     assert!(Structure::from_rows(&[&[1.0; 9]]).is_err());
     assert!(Structure::from_rows(&[&[1.0, 2.0], &[1.0]]).is_err());
+}
+
+#[test]
+fn improved_closed_form_is_feasible_and_never_better_than_the_qp() {
+    // Where the closed form finds tensions they produce f within the limits, sit no nearer the
+    // middle than the QP's, and equal them when no limit is active there; how often it misses a
+    // feasible wrench or the optimum is printed (Pott's method is not exact by design).
+    for (fam, seed) in [(Family::Planar4, 11), (Family::Spatial8, 12), (Family::Random6x8, 13)] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut found, mut missed, mut suboptimal, mut feasible) = (0, 0, 0, 0);
+        for case in 0..2000 {
+            let (a, lim, f) = draw(fam, &mut rng);
+            let m = a.m();
+            let qp = allocate(&a, &f, &lim);
+            let cf = improved_closed_form(&a, &f, &lim);
+            feasible += usize::from(qp.feasible);
+            let Some(t) = cf else {
+                missed += usize::from(qp.feasible);
+                continue;
+            };
+            found += 1;
+            assert!(qp.feasible, "{fam:?} case {case}: the closed form found tensions the QP calls infeasible");
+            assert!(a.residual(&t, &f) <= 1e-9, "{fam:?} case {case}: |A t - f| = {:e}", a.residual(&t, &f));
+            assert!((0..m).all(|j| t[j] >= lim.t_min()[j] && t[j] <= lim.t_max()[j]), "{fam:?} case {case}: {t:?}");
+            let dist = |t: &[f64]| (0..m).map(|j| (t[j] - lim.mid()[j]).powi(2)).sum::<f64>();
+            let (d_cf, d_qp) = (dist(&t), dist(&qp.t));
+            assert!(d_cf >= d_qp - 1e-9 * (1.0 + d_qp), "{fam:?} case {case}: closed form nearer the middle than the QP optimum");
+            let qp_free = (0..m).all(|j| qp.t[j] > lim.t_min()[j] && qp.t[j] < lim.t_max()[j]);
+            let dev = (0..m).map(|j| (t[j] - qp.t[j]).abs()).fold(0.0, f64::max);
+            if qp_free {
+                assert!(dev <= 1e-9, "{fam:?} case {case}: no limit active, yet {dev:e} N from the QP");
+            }
+            suboptimal += usize::from(dev > 1e-6);
+        }
+        println!("{fam:?}: closed form found tensions for {found} of {feasible} feasible wrenches; {suboptimal} of them > 1e-6 N off the QP optimum; {missed} missed");
+        assert!(found > feasible / 2, "{fam:?}: {found} of {feasible}");
+    }
 }

@@ -2,13 +2,16 @@
 //! tests/allocation.rs, every family, one pipeline per size (the constants ALLOC_N, ALLOC_M).
 //!
 //! Both see the same inputs (the f64 function is given the f32-rounded problem), so what differs
-//! is the arithmetic alone. The tolerance on tensions is 2e-4 of the largest t_max of the case:
-//! the QP's solution moves with its data by about the condition number of the free columns
-//! times the perturbation, and f32 leaves ~1e-7 relative per operation over a few dozen
-//! operations per solve and up to ~20 solves; the random geometries keep the condition numbers
-//! below ~1e2, so 1e-7 * 30 * 1e2 * a margin of ~1e0..1e1 (the max seen is printed). Wrenches
-//! on the border of the reachable set (f64 residual within the f32 feasibility tolerance) may
-//! get either flag: counted, not failed.
+//! is the arithmetic alone. The tolerance on tensions is 2e-4 of the case's largest t_max. What
+//! the f32 kernel can be off by: f32 roundoff (1.2e-7 relative) in each of the O(n m) operations
+//! of a solve, times the condition number of the free columns (below ~10 on these geometries;
+//! the worst case's is printed), accumulated over up to ~20 active-set steps that each keep
+//! A t = f only to that roundoff; and the kernel's stopping tolerance ALLOC_KKT_TOL, 5e-6 of the
+//! tension scale, which lets it stop that far from stationarity or leave a cable on a limit whose
+//! multiplier is within it. Together ~1e-4 of t_max at most; 6.5e-5 is seen, so 2e-4 leaves a
+//! factor 3. Residuals |A t - f| are compared within the same fraction of the force scale.
+//! Wrenches on the border of the reachable set (f64 residual within the f32 feasibility test's
+//! reach, 1e-4 of the force scale) may get either flag: counted (at most 1%), not failed.
 mod allocation_common;
 mod gpu_common;
 
@@ -170,6 +173,15 @@ fn dispatch(ctx: &GpuContext, n: usize, m: usize, cases: &[f32]) -> anyhow::Resu
     Ok(out)
 }
 
+/// sigma_max / sigma_min of the columns of A whose cables are strictly inside their limits in
+/// `t` (the matrix the solution's sensitivity to roundoff goes with).
+fn free_condition_number(a: &Structure, t: &[f64], lim: &Limits) -> f64 {
+    let free: Vec<usize> = (0..a.m()).filter(|&j| t[j] > lim.t_min()[j] && t[j] < lim.t_max()[j]).collect();
+    let m = nalgebra::DMatrix::from_fn(a.n(), free.len(), |k, c| a.get(k, free[c]));
+    let sv = m.singular_values();
+    sv.max() / sv.min()
+}
+
 /// Tensions: |t_gpu - t_f64| at most this fraction of the case's largest t_max (module doc).
 const T_TOL: f64 = 2e-4;
 
@@ -191,6 +203,7 @@ fn wgsl_allocation_matches_the_f64_reference() {
         }
     }
     let (mut worst_t, mut worst_res, mut border, mut total, mut feasible) = (0.0f64, 0.0f64, 0, 0, 0);
+    let mut worst_cond = 0.0;
     let mut max_iters = [0.0f32; 2];
     for ((n, m), (packed, cases)) in &groups {
         let out = dispatch(&ctx, *n, *m, packed).expect("allocation kernel");
@@ -216,7 +229,10 @@ fn wgsl_allocation_matches_the_f64_reference() {
                 feasible += 1;
                 let dev = (0..*m).map(|j| (t_gpu[j] - want.t[j]).abs()).fold(0.0, f64::max) / scale;
                 assert!(dev <= T_TOL, "{n} x {m} case {c}: |t_gpu - t| = {dev:e} t_max: gpu {row:?}, f64 {:?}", &want.t[..*m]);
-                worst_t = worst_t.max(dev);
+                if dev > worst_t {
+                    worst_t = dev;
+                    worst_cond = free_condition_number(a, &want.t[..*m], lim);
+                }
             }
             // Feasible or not: the GPU's force error is the f64 one's within the same tolerance.
             let extra = (res_gpu - want.residual) / fscale;
@@ -225,9 +241,24 @@ fn wgsl_allocation_matches_the_f64_reference() {
         }
     }
     println!(
-        "wgsl allocation: {total} cases over {} sizes, {feasible} feasible: max |t_gpu - t_f64| {worst_t:.2e} of t_max; \
+        "wgsl allocation: {total} cases over {} sizes, {feasible} feasible: max |t_gpu - t_f64| {worst_t:.2e} of t_max (condition number of that case's free columns: {worst_cond:.1}); \
          max (residual_gpu - residual_f64) {worst_res:.2e} of the force scale; {border} on the border; max iterations {max_iters:?}",
         groups.len()
     );
     assert!(feasible >= 2000 && border <= total / 100, "{feasible} feasible, {border} on the border of {total}");
+}
+
+/// Every free `pub fn` of src/env/allocation.rs that the kernel needs has its WGSL twin (as
+/// tests/gpu_layout.rs holds the physics files to theirs); no GPU needed.
+#[test]
+fn wgsl_mirrors_the_rust_functions_name_for_name() {
+    let module = wgpu::naga::front::wgsl::parse_str(ALLOCATION_WGSL).unwrap_or_else(|e| panic!("{}", e.emit_to_string(ALLOCATION_WGSL)));
+    let have: Vec<String> = module.functions.iter().filter_map(|(_, f)| f.name.clone()).collect();
+    // Host only: the decision on top of `allocate`, array helpers, the method kept for comparison.
+    let host_only = ["holdable", "wrench", "improved_closed_form"];
+    let src = include_str!("../src/env/allocation.rs");
+    let rust: Vec<&str> = src.lines().filter_map(|l| l.strip_prefix("pub fn ")).map(|r| r.split(['(', '<']).next().unwrap_or("")).collect();
+    assert!(rust.len() >= 6, "{rust:?}");
+    let missing: Vec<&&str> = rust.iter().filter(|f| !host_only.contains(f) && !have.iter().any(|h| h == *f)).collect();
+    assert!(missing.is_empty(), "functions of allocation.rs without a WGSL twin: {missing:?}");
 }

@@ -1,4 +1,4 @@
-// Tension distribution in f32: the functions of src/env/allocation.rs, name for name (its module
+// Tension distribution in f32: the functions of src/env/allocation/mod.rs, name for name (its module
 // doc gives the method and its sources). Sizes are the pipeline constants ALLOC_N (rows, <= 6)
 // and ALLOC_M (cables, <= 8); arrays are fixed at 8, loops run to those constants, every loop
 // has the stated bound (`iteration_bound`), and no condition depends on limits or other inputs
@@ -182,7 +182,7 @@ fn force_scale(pr: AllocProblem) -> f32 {
     return s;
 }
 
-// Phase 1: bounded-variable least squares (allocation.rs `bounded_least_squares`).
+// Phase 1: bounded-variable least squares (allocation/mod.rs `bounded_least_squares`).
 fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
     var p = pr;
     var cols = alloc_columns(pr);

@@ -248,7 +248,7 @@ fn wgsl_allocation_matches_the_f64_reference() {
     assert!(feasible >= 2000 && border <= total / 100, "{feasible} feasible, {border} on the border of {total}");
 }
 
-/// Every free `pub fn` of src/env/allocation.rs that the kernel needs has its WGSL twin (as
+/// Every free `pub fn` of src/env/allocation/mod.rs that the kernel needs has its WGSL twin (as
 /// tests/gpu_layout.rs holds the physics files to theirs); no GPU needed.
 #[test]
 fn wgsl_mirrors_the_rust_functions_name_for_name() {
@@ -256,9 +256,9 @@ fn wgsl_mirrors_the_rust_functions_name_for_name() {
     let have: Vec<String> = module.functions.iter().filter_map(|(_, f)| f.name.clone()).collect();
     // Host only: the decision on top of `allocate`, array helpers, the method kept for comparison.
     let host_only = ["holdable", "wrench", "improved_closed_form"];
-    let src = include_str!("../src/env/allocation.rs");
+    let src = include_str!("../src/env/allocation/mod.rs");
     let rust: Vec<&str> = src.lines().filter_map(|l| l.strip_prefix("pub fn ")).map(|r| r.split(['(', '<']).next().unwrap_or("")).collect();
     assert!(rust.len() >= 6, "{rust:?}");
     let missing: Vec<&&str> = rust.iter().filter(|f| !host_only.contains(f) && !have.iter().any(|h| h == *f)).collect();
-    assert!(missing.is_empty(), "functions of allocation.rs without a WGSL twin: {missing:?}");
+    assert!(missing.is_empty(), "functions of allocation/mod.rs without a WGSL twin: {missing:?}");
 }

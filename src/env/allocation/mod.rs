@@ -43,8 +43,11 @@
 //! tests' random cases, whose maxima `tests/allocation.rs` prints).
 use thiserror::Error;
 
+mod closed_form;
+pub use closed_form::improved_closed_form;
+
 /// The WGSL twin of this module (f32, sizes from the pipeline constants `ALLOC_N`, `ALLOC_M`).
-pub const ALLOCATION_WGSL: &str = include_str!("../../shaders/allocation.wgsl");
+pub const ALLOCATION_WGSL: &str = include_str!("../../../shaders/allocation.wgsl");
 
 /// Most rows of a structure matrix (a rigid body's wrench).
 pub const MAX_N: usize = 6;
@@ -74,7 +77,7 @@ pub enum AllocationError {
     Rows(usize),
     #[error("a structure matrix needs 1 to {MAX_M} cables, got {0}")]
     Cables(usize),
-    #[error("row {row} of the structure matrix has {got} entries, the first has {want}")]
+    #[error("row (or column) {row} of the structure matrix has {got} entries, the first has {want}")]
     Ragged { row: usize, got: usize, want: usize },
     #[error("{what}: {got} limits given for {want} cables")]
     LimitCount { what: &'static str, got: usize, want: usize },
@@ -120,12 +123,10 @@ impl Structure {
             return Err(AllocationError::Cables(m));
         }
         let n = cols[0].len();
-        let rows: Vec<Vec<f64>> = (0..n).map(|k| cols.iter().map(|c| c.get(k).copied().unwrap_or(f64::NAN)).collect()).collect();
-        for (j, c) in cols.iter().enumerate() {
-            if c.len() != n {
-                return Err(AllocationError::Ragged { row: j, got: c.len(), want: n });
-            }
+        if let Some((j, c)) = cols.iter().enumerate().find(|(_, c)| c.len() != n) {
+            return Err(AllocationError::Ragged { row: j, got: c.len(), want: n });
         }
+        let rows: Vec<Vec<f64>> = (0..n).map(|k| cols.iter().map(|c| c[k]).collect()).collect();
         let refs: Vec<&[f64]> = rows.iter().map(|r| r.as_slice()).collect();
         Self::from_rows(&refs)
     }
@@ -539,67 +540,6 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
 /// with [`Limits::with_margin`]).
 pub fn holdable(a: &Structure, f_hold: &[f64; MAX_N], lim: &Limits) -> bool {
     allocate(a, f_hold, lim).feasible
-}
-
-/// The improved closed-form force distribution (Pott, Computational Kinematics 2014; the closed
-/// form of Pott, Bruckmann, Mikelsons 2009 is its first pass): t = t_mid + A_F^+ (f - A t_mid)
-/// on the free cables F (the minimum-norm correction, so without limits this is the QP's
-/// optimum); while some cable is outside its limits, the one furthest outside is fixed on the
-/// limit it crossed and the rest redistributed; `None` once fewer than n cables (or a rank-
-/// deficient set) are left. At most m - n + 1 passes. Not the QP optimum once a limit is active,
-/// and it can miss feasible wrenches: [`allocate`] is the method the physics uses; this one is
-/// here to compare against (CASPR's interchangeable solvers), host only.
-pub fn improved_closed_form(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<[f64; MAX_M]> {
-    let (n, m) = (a.n, a.m);
-    let cols = columns_of(a);
-    let c = lim.mid();
-    let mut t = c;
-    let mut free: u32 = (1 << m) - 1;
-    for _ in 0..=(m - n.min(m)) {
-        // The free cables' share: f minus the fixed cables' forces, minus A_F t_mid.
-        let mut r = [0.0; MAX_M];
-        let at = a.apply(&t);
-        for k in 0..n {
-            r[k] = f[k] - at[k];
-        }
-        // A basic solution of A_F d = r, then its part in the row space of A_F (the minimum-norm
-        // one): d minus the residual of projecting d on the range of A_F^T.
-        let basic = lstsq(&cols, m, free, n, &r);
-        if basic.r[..n].iter().map(|x| x * x).sum::<f64>().sqrt() > FEAS_TOL * force_scale(a, f, lim) {
-            return None;
-        }
-        let mut rows = [[0.0; MAX_M]; MAX_M];
-        for j in 0..m {
-            if (free >> j) & 1 == 1 {
-                for k in 0..n {
-                    rows[k][j] = a.a[k][j];
-                }
-            }
-        }
-        let null_part = lstsq(&rows, n, (1 << n) - 1, m, &basic.x).r;
-        let mut worst = 0.0;
-        let mut worst_j = m;
-        let mut trial = t;
-        for j in 0..m {
-            if (free >> j) & 1 == 1 {
-                trial[j] = c[j] + basic.x[j] - null_part[j];
-                let out = (lim.t_min[j] - trial[j]).max(trial[j] - lim.t_max[j]);
-                if out > worst {
-                    worst = out;
-                    worst_j = j;
-                }
-            }
-        }
-        if worst_j == m {
-            return Some(trial);
-        }
-        t[worst_j] = trial[worst_j].clamp(lim.t_min[worst_j], lim.t_max[worst_j]);
-        free &= !(1 << worst_j);
-        if (free.count_ones() as usize) < n {
-            return None;
-        }
-    }
-    None
 }
 
 /// A wrench array from a slice of at most [`MAX_N`] entries (the rest 0).

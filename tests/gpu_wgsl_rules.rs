@@ -223,3 +223,12 @@ fn the_check_finds_uniform_branches_through_calls_locals_and_results() {
     let found = Analysis::uniform_branches(&parse(&shader_source(Some(("fine.wgsl", fine)))));
     assert!(!found.iter().any(|f| f.starts_with("fine:")), "{found:?}");
 }
+
+#[test]
+fn the_robot_kernel_branches_on_no_uniform_alone() {
+    // shaders/robot.wgsl after allocation.wgsl, as GpuRobotEnv compiles them (limits, anchors and
+    // gains from the uniform `rp`).
+    let src = format!("{}\n{}", cspr::env::allocation::ALLOCATION_WGSL, cspr::env::gpu_robot::ROBOT_WGSL);
+    let found = Analysis::uniform_branches(&parse(&src));
+    assert!(found.is_empty(), "the robot program branches on uniforms alone (use select or a pipeline constant): {found:?}");
+}

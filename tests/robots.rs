@@ -232,7 +232,7 @@ fn bad_robots_exit_2_naming_the_field_and_write_nothing() {
         ("gravity = [9.81, 0.0, 0.0]", "gravity = [9.81, 0.0]", "robot.gravity"),
         ("target_box = { x = [0.3, 1.0],", "target_box = { x = [3.0, 4.0],", "task.target_box"),
         ("walls = { x = [0.1, 1.2], y = [-0.45, 0.45], z = [-0.45, 0.45] }", "walls = { x = [0.1, 1.2], y = [-0.45, 0.45] }", "task.walls"),
-        ("mass = 0.5 ", "anchor1 = [0.0, 0.1]\nmass = 0.5 ", "robot.anchor1"),
+        ("mass = 0.5 ", "anchor1 = [0.0, 0.1]\nmass = 0.5 ", "robot.anchors"),
     ];
     for (from, to, field) in cases {
         assert!(base.contains(from), "{from}");
@@ -245,13 +245,20 @@ fn bad_robots_exit_2_naming_the_field_and_write_nothing() {
         assert!(err.contains(&format!("`{field}`")), "{field}: {err}");
         assert!(!out_dir.exists(), "{field}: something was written");
     }
-    // The gpu backend refuses a robot its kernels do not model, naming the field.
+    // A file of before `anchors` reads as the same robot.
+    let old = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/paper-r3.toml"))
+        .unwrap()
+        .replace("anchors = [[0.0, -0.3], [0.0, 0.3]]", "anchor1 = [0.0, -0.3]\nanchor2 = [0.0, 0.3]");
+    assert!(old.contains("anchor2"));
+    let old = Config::from_toml(&old, "old.toml").unwrap();
+    assert_eq!(old, config("paper-r3"));
+    // APG refuses a robot its Jacobian does not cover, naming the field.
     let o = cspr_cmd()
-        .args(["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-8cable.toml"), "--set", "train.backend=\"gpu\"", "--out"])
-        .arg(dir.path().join("gpu"))
+        .args(["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-8cable.toml"), "--set", "train.algorithm=\"apg\"", "--out"])
+        .arg(dir.path().join("apg"))
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("`train.backend`"));
-    assert!(!Path::new(&dir.path().join("gpu")).exists());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("`train.algorithm`"));
+    assert!(!Path::new(&dir.path().join("apg")).exists());
 }

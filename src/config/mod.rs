@@ -66,7 +66,10 @@ pub const DEFAULT_CONFIG: &str = include_str!("../../configs/fast.toml");
 impl Config {
     /// Parse TOML text; `source_name` names the file in errors.
     pub fn from_toml(text: &str, source_name: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::new(source_name, e.to_string()))?;
+        let cfg: Config = match legacy_anchors(text, source_name)? {
+            Some(doc) => doc.try_into().map_err(|e: toml::de::Error| ConfigError::new(source_name, e.to_string()))?,
+            None => toml::from_str(text).map_err(|e| ConfigError::new(source_name, e.to_string()))?,
+        };
         cfg.validate().map_err(|m| ConfigError::new(source_name, m))?;
         Ok(cfg)
     }
@@ -141,13 +144,6 @@ impl Config {
                 self.robot.dim()
             ));
         }
-        if !self.robot.is_planar_two_cable() && (self.train.backend == Backend::Gpu || self.eval_backend() == Backend::Gpu) {
-            return Err(format!(
-                "`train.backend` = \"gpu\" (or eval.backend) runs the 2-cable planar robot only, this robot has {} cables in {} dimensions: use \"cpu\"",
-                self.robot.cables(),
-                self.robot.dim()
-            ));
-        }
         self.sac.validate()?;
         self.train.validate()?;
         self.eval.validate()?;
@@ -200,6 +196,28 @@ fn check_layers(name: &str, hidden: &[usize]) -> Result<(), String> {
         return Err(format!("`{name}` needs at least one layer, each of width >= 1"));
     }
     Ok(())
+}
+
+/// A file written before `robot.anchors` (its `anchor1` / `anchor2`: every config and exported
+/// policy of the paper's robot until then) reads as the same two cables, in that order: the
+/// document with `anchors` in their place; None when the text has neither key.
+fn legacy_anchors(text: &str, source_name: &str) -> Result<Option<toml::Value>, ConfigError> {
+    if !(text.contains("anchor1") || text.contains("anchor2")) {
+        return Ok(None);
+    }
+    let mut doc: toml::Table = toml::from_str(text).map_err(|e| ConfigError::new(source_name, e.to_string()))?;
+    let Some(robot) = doc.get_mut("robot").and_then(|r| r.as_table_mut()) else { return Ok(None) };
+    let (a1, a2) = (robot.remove("anchor1"), robot.remove("anchor2"));
+    if a1.is_none() && a2.is_none() {
+        return Ok(None);
+    }
+    if robot.contains_key("anchors") {
+        return Err(ConfigError::new(source_name, "`robot.anchors` replaces anchor1 and anchor2: give the anchors only"));
+    }
+    let defaults = RobotConfig::default().anchors;
+    let point = |v: Option<toml::Value>, j: usize| v.unwrap_or_else(|| toml::Value::try_from(&defaults[j]).expect("two floats"));
+    robot.insert("anchors".into(), toml::Value::Array(vec![point(a1, 0), point(a2, 1)]));
+    Ok(Some(toml::Value::Table(doc)))
 }
 
 /// Fields whose default is absent (`Option`) and may be set although the written TOML lacks them.

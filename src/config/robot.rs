@@ -2,8 +2,9 @@
 //!
 //! A robot is a point mass on m cables (2 to 8) in d dimensions (2: a vertical plane, x down,
 //! y horizontal; 3: x down, y and z horizontal), one anchor per cable. `anchors` replaced the
-//! paper robot's `anchor1` / `anchor2`: a file that still sets those is refused with a message
-//! saying how to write them (the same two points, in order, as `anchors`).
+//! paper robot's `anchor1` / `anchor2`: a file written before (a config, or the config inside an
+//! exported policy) still reads, as `anchors = [anchor1, anchor2]` (`Config::from_toml`); a file
+//! that gives both spellings, or a `--set robot.anchor1`, is refused with a message saying so.
 use serde::{Deserialize, Serialize};
 
 use super::{require, require_finite, Bound};

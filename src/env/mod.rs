@@ -14,6 +14,7 @@ pub mod cpu;
 pub mod cpu_robot;
 pub mod dynamics;
 pub mod gpu;
+pub mod gpu_robot;
 pub mod jacobian;
 pub mod rng;
 pub mod robot;
@@ -158,7 +159,7 @@ pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Resu
     if !cfg.robot.is_planar_two_cable() {
         return match backend {
             Backend::Cpu => Ok(Box::new(RobotEnv::new(cfg, num_envs)?)),
-            Backend::Gpu => anyhow::bail!("{}", gpu_refusal(cfg)),
+            Backend::Gpu => Ok(Box::new(gpu_robot::GpuRobotEnv::new(cfg, num_envs)?)),
         };
     }
     match backend {
@@ -225,11 +226,11 @@ impl BatchedEnv for CpuBackend {
     }
 }
 
-/// Why the gpu backend cannot run this robot (its kernels are the paper robot's, 2 cables in the
-/// plane; issue 27 item 2's WGSL for m cables and 3-D is not written yet).
+/// Why `GpuEnv` (the paper robot's kernels) refuses this robot: `make_env` builds
+/// `gpu_robot::GpuRobotEnv` for every other robot.
 pub fn gpu_refusal(cfg: &Config) -> String {
     format!(
-        "the gpu backend runs the 2-cable planar robot (t_min = 0) only; this robot has {} cables in {} dimensions: use the cpu backend",
+        "GpuEnv runs the 2-cable planar robot (t_min = 0) only; this robot has {} cables in {} dimensions (gpu_robot::GpuRobotEnv runs it)",
         cfg.robot.cables(),
         cfg.robot.dim()
     )

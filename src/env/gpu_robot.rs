@@ -1,0 +1,571 @@
+//! The `gpu` backend for any point-mass robot (`env/robot.rs` in WGSL, `shaders/robot.wgsl`
+//! after `shaders/allocation.wgsl`): one invocation steps one environment, the sizes d and m and
+//! every mode are pipeline constants. The paper's robot keeps `GpuEnv` and its kernels.
+//!
+//! Per step: the inputs are written, the step kernel runs, the rows come back (the observation
+//! is computed on the host from the row, as `GpuEnv` does); environments whose episode ended are
+//! reset on the host (the f64 `robot::reset_state`, rounded to f32) and their rows written back
+//! with the next step's inputs. Simpler than `GpuEnv`'s device-side resets and its mapped path,
+//! and as exact: a reset is the reference's own, to f32 rounding.
+use super::allocation::{ALLOCATION_WGSL, MAX_M};
+use super::robot::{self, RState, Robot, V3};
+use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, FLAG_INFEASIBLE, FLAG_TERMINATED, FLAG_TRUNCATED};
+use crate::config::{ActionMode, Config, ControlConfig, Integrator, Reference, Reward, Workspace};
+use crate::env::control::PdGains;
+use crate::gpu::GpuContext;
+use anyhow::{anyhow, bail, Result};
+use bytemuck::{Pod, Zeroable};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// The kernel's source: the allocation, then the robot's step.
+pub const ROBOT_WGSL: &str = include_str!("../../shaders/robot.wgsl");
+const WG: u32 = 64;
+
+/// `RobotParams` of shaders/robot.wgsl.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct GpuRobotParams {
+    pub anchors: [[f32; 4]; 8],
+    pub t_lo: [f32; 8],
+    pub t_hi: [f32; 8],
+    pub gravity: [f32; 4],
+    pub walls_lo: [f32; 4],
+    pub walls_hi: [f32; 4],
+    pub walls_centre: [f32; 4],
+    pub k: [f32; 4],
+    pub mass: f32,
+    pub inv_mass: f32,
+    pub dt: f32,
+    pub half_dt: f32,
+    pub half_dt_sq: f32,
+    pub sixth_dt: f32,
+    pub terminate_penalty: f32,
+    pub residual_scale: f32,
+    pub residual_fade: f32,
+    pub residual_fade_speed: f32,
+    pub k_distance: f32,
+    pub k_rate: f32,
+    pub act_kp: f32,
+    pub act_kd: f32,
+    pub ctrl_kp: f32,
+    pub ctrl_kd: f32,
+    pub ref_time: f32,
+    pub inv_ref_time: f32,
+    pub accel_half: f32,
+    pub n: u32,
+    pub episode_steps: u32,
+    pub pad: [u32; 3],
+}
+
+/// `RobotRow` of shaders/robot.wgsl: the state and the last step's outputs (160 bytes).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct GpuRobotRow {
+    pub p: [f32; 4],
+    pub v: [f32; 4],
+    pub a: [f32; 4],
+    pub target: [f32; 4],
+    pub target_v: [f32; 4],
+    pub start: [f32; 4],
+    pub t_prev: [f32; 8],
+    /// step, episode, flags of the last step, unused.
+    pub info: [u32; 4],
+    /// reward, error of the last step.
+    pub out: [f32; 4],
+}
+
+fn v4(v: V3) -> [f32; 4] {
+    [v.x as f32, v.y as f32, v.z as f32, 0.0]
+}
+
+fn w3(v: [f32; 4]) -> V3 {
+    V3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+}
+
+impl GpuRobotParams {
+    pub fn new(r: &Robot, n: u32, ctrl: &ControlConfig) -> Self {
+        let b = &r.base;
+        let mut anchors = [[0.0; 4]; 8];
+        for j in 0..r.cables {
+            anchors[j] = v4(r.anchors[j]);
+        }
+        let half = (0..r.cables).map(|j| r.t_half(j)).sum::<f64>() / r.cables as f64;
+        let mut p = Self {
+            anchors,
+            t_lo: r.t_lo.map(|x| x as f32),
+            t_hi: r.t_hi.map(|x| x as f32),
+            gravity: v4(r.gravity),
+            walls_lo: v4(r.walls.lo),
+            walls_hi: v4(r.walls.hi),
+            walls_centre: v4(r.walls.centre()),
+            k: b.k.map(|x| x as f32),
+            mass: b.mass as f32,
+            inv_mass: (1.0 / b.mass) as f32,
+            dt: b.dt as f32,
+            half_dt: (0.5 * b.dt) as f32,
+            half_dt_sq: (0.5 * b.dt * b.dt) as f32,
+            sixth_dt: (b.dt / 6.0) as f32,
+            terminate_penalty: b.terminate_penalty as f32,
+            residual_scale: b.residual_scale as f32,
+            residual_fade: b.residual_fade as f32,
+            residual_fade_speed: b.residual_fade_speed as f32,
+            k_distance: b.k_distance as f32,
+            k_rate: b.k_rate as f32,
+            act_kp: b.pd_kp as f32,
+            act_kd: b.pd_kd as f32,
+            ctrl_kp: 0.0,
+            ctrl_kd: 0.0,
+            ref_time: 1.0,
+            inv_ref_time: 1.0,
+            accel_half: half as f32,
+            n,
+            episode_steps: b.episode_steps,
+            pad: [0; 3],
+        };
+        p.set_control(ctrl);
+        p
+    }
+
+    pub fn set_control(&mut self, ctrl: &ControlConfig) {
+        let g = PdGains::from_config(ctrl);
+        self.ctrl_kp = g.kp as f32;
+        self.ctrl_kd = g.kd as f32;
+        self.ref_time = ctrl.reference_time as f32;
+        self.inv_ref_time = (1.0 / ctrl.reference_time) as f32;
+    }
+}
+
+/// A state as its f32 row (zero outputs).
+pub fn to_row(s: &RState) -> GpuRobotRow {
+    let mut t_prev = [0.0f32; 8];
+    for j in 0..MAX_M {
+        t_prev[j] = s.t_prev[j] as f32;
+    }
+    GpuRobotRow {
+        p: v4(s.p),
+        v: v4(s.v),
+        a: v4(s.a),
+        target: v4(s.target),
+        target_v: v4(s.target_v),
+        start: v4(s.start),
+        t_prev,
+        info: [s.step, s.episode, 0, 0],
+        out: [0.0; 4],
+    }
+}
+
+/// A row's state, widened losslessly to f64.
+pub fn from_row(r: &GpuRobotRow) -> RState {
+    let mut t_prev = [0.0; MAX_M];
+    for j in 0..MAX_M {
+        t_prev[j] = r.t_prev[j] as f64;
+    }
+    RState {
+        p: w3(r.p),
+        v: w3(r.v),
+        a: w3(r.a),
+        target: w3(r.target),
+        target_v: w3(r.target_v),
+        start: w3(r.start),
+        t_prev,
+        step: r.info[0],
+        episode: r.info[1],
+    }
+}
+
+pub struct GpuRobotEnv {
+    ctx: Arc<GpuContext>,
+    r: Robot,
+    gp: GpuRobotParams,
+    n: usize,
+    params_buf: wgpu::Buffer,
+    rows_buf: wgpu::Buffer,
+    input_buf: wgpu::Buffer,
+    tension_buf: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    module: wgpu::ShaderModule,
+    layout: wgpu::PipelineLayout,
+    /// By (input mode, record tension, reference).
+    pipelines: HashMap<(u32, bool, u32), wgpu::ComputePipeline>,
+    rows: Vec<GpuRobotRow>,
+    rows_dirty: bool,
+    out: StepOutput,
+    seed: u64,
+    record_tension: bool,
+    infeasible_steps: u64,
+    reference: u32,
+}
+
+impl GpuRobotEnv {
+    pub fn new(cfg: &Config, num_envs: usize) -> Result<Self> {
+        Self::with_context(GpuContext::shared()?, cfg, num_envs)
+    }
+
+    pub fn with_context(ctx: Arc<GpuContext>, cfg: &Config, num_envs: usize) -> Result<Self> {
+        if num_envs == 0 || num_envs > (1 << 22) {
+            bail!("the robot gpu backend serves 1 to 4194304 environments, got {num_envs}");
+        }
+        let r = Robot::from_config(cfg)?;
+        let n = num_envs;
+        let dev = &ctx.device;
+        let gp = GpuRobotParams::new(&r, n as u32, &cfg.control);
+        let row_bytes = (n * std::mem::size_of::<GpuRobotRow>()) as u64;
+        let t_bytes = (n * MAX_M * 4) as u64;
+        let buf = |label: &str, size: u64, usage: wgpu::BufferUsages| {
+            dev.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
+        };
+        use wgpu::BufferUsages as U;
+        let (params_buf, rows_buf, input_buf, tension_buf, readback) = ctx.validated("creating the robot gpu buffers", || {
+            (
+                buf("robot params", std::mem::size_of::<GpuRobotParams>() as u64, U::STORAGE | U::COPY_DST),
+                buf("robot rows", row_bytes, U::STORAGE | U::COPY_SRC | U::COPY_DST),
+                buf("robot inputs", t_bytes, U::STORAGE | U::COPY_DST),
+                buf("robot tensions", t_bytes, U::STORAGE | U::COPY_SRC),
+                buf("robot readback", row_bytes + t_bytes, U::MAP_READ | U::COPY_DST),
+            )
+        })?;
+        let entry = |binding: u32, ty: wgpu::BufferBindingType| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: None },
+            count: None,
+        };
+        let storage = |read_only| wgpu::BufferBindingType::Storage { read_only };
+        let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("robot bind group layout"),
+            entries: &[entry(0, storage(true)), entry(1, storage(false)), entry(2, storage(true)), entry(3, storage(false))],
+        });
+        let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("robot pipeline layout"),
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let bind_group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("robot bind group"),
+            layout: &bgl,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: params_buf.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 1, resource: rows_buf.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: input_buf.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 3, resource: tension_buf.as_entire_binding() },
+            ],
+        });
+        let src = format!("{ALLOCATION_WGSL}\n// ---- robot.wgsl ----\n{ROBOT_WGSL}");
+        let module = ctx.validated("compiling shaders/{allocation,robot}.wgsl", || {
+            dev.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("cspr robot shaders"), source: wgpu::ShaderSource::Wgsl(src.into()) })
+        })?;
+        ctx.queue.write_buffer(&params_buf, 0, bytemuck::bytes_of(&gp));
+        let mut out = StepOutput::zeroed(n);
+        out.obs = vec![0.0; n * r.obs_dim()];
+        out.final_obs = vec![0.0; n * r.obs_dim()];
+        let mut env = Self {
+            ctx,
+            r,
+            gp,
+            n,
+            params_buf,
+            rows_buf,
+            input_buf,
+            tension_buf,
+            readback,
+            bind_group,
+            module,
+            layout,
+            pipelines: HashMap::new(),
+            rows: vec![GpuRobotRow::zeroed(); n],
+            rows_dirty: true,
+            out,
+            seed: 0,
+            record_tension: false,
+            infeasible_steps: 0,
+            reference: reference_constant(cfg.control.reference),
+        };
+        env.reset(0)?;
+        Ok(env)
+    }
+
+    pub fn robot(&self) -> &Robot {
+        &self.r
+    }
+
+    /// The override constants of a step pipeline.
+    fn constants(&self, input_mode: u32, record: bool, reference: u32) -> Vec<(&'static str, f64)> {
+        let b = &self.r.base;
+        let input_w = if input_mode == 1 { self.r.cables } else { self.r.act_dim() };
+        vec![
+            ("WG", WG as f64),
+            ("D", self.r.dim as f64),
+            ("M", self.r.cables as f64),
+            ("ALLOC_N", self.r.dim as f64),
+            ("ALLOC_M", self.r.cables as f64),
+            ("INPUT_MODE", input_mode as f64),
+            ("INPUT_W", input_w as f64),
+            ("ACTION_MODE", match b.action {
+                ActionMode::Absolute => 0.0,
+                ActionMode::Residual => 1.0,
+                ActionMode::PdResidual => 2.0,
+                ActionMode::PdAccelResidual => 3.0,
+            }),
+            ("INTEGRATOR", match b.integrator {
+                Integrator::Euler => 0.0,
+                Integrator::Rk4 => 1.0,
+            }),
+            ("REWARD", match b.reward {
+                Reward::R1 => 0.0,
+                Reward::R2 => 1.0,
+                Reward::R3 => 2.0,
+            }),
+            ("WORKSPACE", match b.workspace {
+                Workspace::Walls => 0.0,
+                Workspace::Terminate => 1.0,
+                Workspace::Free => 2.0,
+            }),
+            ("REFERENCE", reference as f64),
+            ("RATE_PENALTY", if b.k_rate != 0.0 { 1.0 } else { 0.0 }),
+            ("RECORD_TENSION", if record { 1.0 } else { 0.0 }),
+        ]
+    }
+
+    fn pipeline(&mut self, input_mode: u32) -> Result<wgpu::ComputePipeline> {
+        let key = (input_mode, self.record_tension, self.reference);
+        if let Some(p) = self.pipelines.get(&key) {
+            return Ok(p.clone());
+        }
+        let consts = self.constants(key.0, key.1, key.2);
+        let ctx = self.ctx.clone();
+        let p = ctx.validated(&format!("creating the robot step pipeline (input {input_mode}, d {}, m {})", self.r.dim, self.r.cables), || {
+            ctx.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some("cspr robot step"),
+                layout: Some(&self.layout),
+                module: &self.module,
+                entry_point: Some("robot_step_main"),
+                compilation_options: wgpu::PipelineCompilationOptions { constants: &consts, zero_initialize_workgroup_memory: false },
+                cache: None,
+            })
+        })?;
+        self.pipelines.insert(key, p.clone());
+        Ok(p)
+    }
+
+    fn upload_rows(&mut self) {
+        if self.rows_dirty {
+            self.ctx.queue.write_buffer(&self.rows_buf, 0, bytemuck::cast_slice(&self.rows));
+            self.rows_dirty = false;
+        }
+    }
+
+    fn all_obs(&self) -> Vec<f32> {
+        let od = self.r.obs_dim();
+        let mut o = [0.0f64; 12];
+        let mut out = Vec::with_capacity(self.n * od);
+        for row in &self.rows {
+            robot::observation(&from_row(row), &self.r, &mut o[..od]);
+            out.extend(o[..od].iter().map(|x| *x as f32));
+        }
+        out
+    }
+
+    /// One dispatch of the step kernel, the rows (and tensions) read back, outputs filled,
+    /// finished episodes reset on the host.
+    fn run_step(&mut self, input_mode: u32, inputs: Option<&[f32]>) -> Result<&StepOutput> {
+        let pipeline = self.pipeline(input_mode)?;
+        self.upload_rows();
+        if let Some(x) = inputs {
+            self.ctx.queue.write_buffer(&self.input_buf, 0, bytemuck::cast_slice(x));
+        }
+        let row_bytes = (self.n * std::mem::size_of::<GpuRobotRow>()) as u64;
+        let t_bytes = (self.n * MAX_M * 4) as u64;
+        let groups = (self.n as u32).div_ceil(WG);
+        let ctx = self.ctx.clone();
+        ctx.scoped("the robot step", || {
+            let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("cspr robot step") });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("robot step"), timestamp_writes: None });
+                pass.set_pipeline(&pipeline);
+                pass.set_bind_group(0, &self.bind_group, &[]);
+                pass.dispatch_workgroups(groups, 1, 1);
+            }
+            enc.copy_buffer_to_buffer(&self.rows_buf, 0, &self.readback, 0, row_bytes);
+            if self.record_tension {
+                enc.copy_buffer_to_buffer(&self.tension_buf, 0, &self.readback, row_bytes, t_bytes);
+            }
+            ctx.queue.submit([enc.finish()]);
+            Ok(())
+        })?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.readback.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        ctx.wait()?;
+        rx.recv()?.map_err(|e| anyhow!("mapping the robot rows on {}: {e:?}", ctx.adapter_name()))?;
+        {
+            let view = self.readback.slice(..).get_mapped_range().map_err(|e| anyhow!("reading the robot rows: {e:?}"))?;
+            self.rows.copy_from_slice(bytemuck::cast_slice(&view[..row_bytes as usize]));
+            if self.record_tension {
+                let m = self.r.cables;
+                let t: &[f32] = bytemuck::cast_slice(&view[row_bytes as usize..]);
+                self.out.tension.resize(self.n * m, 0.0);
+                for i in 0..self.n {
+                    self.out.tension[i * m..(i + 1) * m].copy_from_slice(&t[i * m..(i + 1) * m]);
+                }
+            }
+        }
+        self.readback.unmap();
+        let od = self.r.obs_dim();
+        let mut o = [0.0f64; 12];
+        let r = self.r;
+        for i in 0..self.n {
+            let row = self.rows[i];
+            let flags = row.info[2];
+            self.out.flags[i] = flags;
+            self.out.reward[i] = row.out[0];
+            self.out.error[i] = row.out[1];
+            if flags & FLAG_INFEASIBLE != 0 {
+                self.infeasible_steps += 1;
+            }
+            let mut s = from_row(&row);
+            if flags & (FLAG_TERMINATED | FLAG_TRUNCATED) != 0 {
+                robot::observation(&s, &r, &mut o[..od]);
+                for k in 0..od {
+                    self.out.final_obs[i * od + k] = o[k] as f32;
+                }
+                let fresh = robot::reset_state(self.seed, i as u32, s.episode + 1, &r);
+                self.rows[i] = to_row(&fresh);
+                self.rows[i].info[2] = flags;
+                self.rows[i].out = row.out;
+                self.rows_dirty = true;
+                s = from_row(&self.rows[i]);
+            }
+            robot::observation(&s, &r, &mut o[..od]);
+            for k in 0..od {
+                self.out.obs[i * od + k] = o[k] as f32;
+            }
+        }
+        Ok(&self.out)
+    }
+}
+
+fn reference_constant(r: Reference) -> u32 {
+    match r {
+        Reference::Step => 0,
+        Reference::Quintic => 1,
+    }
+}
+
+impl BatchedEnv for GpuRobotEnv {
+    fn num_envs(&self) -> usize {
+        self.n
+    }
+
+    fn describe(&self) -> String {
+        format!("gpu ({}, {}-D, {} cables)", self.ctx.adapter_name(), self.r.dim, self.r.cables)
+    }
+
+    fn dim(&self) -> usize {
+        self.r.dim
+    }
+
+    fn obs_dim(&self) -> usize {
+        self.r.obs_dim()
+    }
+
+    fn act_dim(&self) -> usize {
+        self.r.act_dim()
+    }
+
+    fn tension_dim(&self) -> usize {
+        self.r.cables
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Vec<f32>> {
+        self.seed = seed;
+        for i in 0..self.n {
+            self.rows[i] = to_row(&robot::reset_state(seed, i as u32, 0, &self.r));
+        }
+        self.rows_dirty = true;
+        Ok(self.all_obs())
+    }
+
+    fn reset_to(&mut self, starts: &[[f64; 2]], targets: &[[f64; 2]]) -> Result<Vec<f32>> {
+        let lift = |v: &[[f64; 2]]| v.iter().map(|p| [p[0], p[1], 0.0]).collect::<Vec<_>>();
+        self.reset_to3(&lift(starts), &lift(targets))
+    }
+
+    fn reset_to3(&mut self, starts: &[[f64; 3]], targets: &[[f64; 3]]) -> Result<Vec<f32>> {
+        if starts.len() != self.n || targets.len() != self.n {
+            bail!("reset_to needs {} starts and targets, got {} and {}", self.n, starts.len(), targets.len());
+        }
+        for i in 0..self.n {
+            self.rows[i] = to_row(&robot::start_state(V3::from(starts[i]), V3::from(targets[i]), 0, &self.r));
+        }
+        self.rows_dirty = true;
+        Ok(self.all_obs())
+    }
+
+    fn step(&mut self, input: Input<'_>) -> Result<&StepOutput> {
+        let (data, mode, w) = match input {
+            Input::Actions(a) => (a, 0, self.r.act_dim()),
+            Input::Tensions(t) => (t, 1, self.r.cables),
+        };
+        if data.len() != self.n * w {
+            bail!("step needs {} inputs ({} envs x {w}), got {}", self.n * w, self.n, data.len());
+        }
+        self.run_step(mode, Some(data))
+    }
+
+    fn set_record_tension(&mut self, on: bool) {
+        self.record_tension = on;
+        if !on {
+            self.out.tension.clear();
+        }
+    }
+
+    fn snapshot(&mut self) -> Result<EnvSnapshot> {
+        let mut snap = EnvSnapshot { seed: self.seed, ..Default::default() };
+        for row in &self.rows {
+            let s = from_row(row);
+            for v in [s.p, s.v, s.a, s.target, s.target_v, s.start] {
+                snap.state.extend_from_slice(v.as_slice());
+            }
+            snap.state.extend_from_slice(&s.t_prev);
+            snap.step.push(s.step);
+            snap.episode.push(s.episode);
+        }
+        Ok(snap)
+    }
+
+    fn restore(&mut self, snap: &EnvSnapshot) -> Result<()> {
+        let w = 18 + MAX_M;
+        if snap.state.len() != self.n * w || snap.step.len() != self.n || snap.episode.len() != self.n {
+            bail!("snapshot holds {} environments, this env has {}", snap.step.len(), self.n);
+        }
+        self.seed = snap.seed;
+        for i in 0..self.n {
+            let x = &snap.state[i * w..(i + 1) * w];
+            let v = |k: usize| V3::new(x[3 * k], x[3 * k + 1], x[3 * k + 2]);
+            let mut t_prev = [0.0; MAX_M];
+            t_prev.copy_from_slice(&x[18..]);
+            let s = RState { p: v(0), v: v(1), a: v(2), target: v(3), target_v: v(4), start: v(5), t_prev, step: snap.step[i], episode: snap.episode[i] };
+            self.rows[i] = to_row(&s);
+        }
+        self.rows_dirty = true;
+        Ok(())
+    }
+
+    fn step_pd(&mut self, ctrl: &ControlConfig) -> Result<&StepOutput> {
+        let mut gp = self.gp;
+        gp.set_control(ctrl);
+        if gp != self.gp {
+            self.gp = gp;
+            self.ctx.queue.write_buffer(&self.params_buf, 0, bytemuck::bytes_of(&self.gp));
+        }
+        self.reference = reference_constant(ctrl.reference);
+        self.run_step(2, None)
+    }
+
+    fn infeasible_steps(&self) -> u64 {
+        self.infeasible_steps
+    }
+}

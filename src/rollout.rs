@@ -2,7 +2,8 @@
 //! actions, a policy or the PD controller (`cspr rollout`): one row per step.
 use crate::config::{Backend, Config, ConfigError, ControlConfig, Workspace};
 use crate::env::dynamics::{self, Params, V2};
-use crate::env::{self, Input, ACT_DIM, OBS_DIM};
+use crate::env::robot::{self, Robot, V3};
+use crate::env::{self, Input};
 use crate::eval::policy_actions;
 use crate::sac::Actor;
 use anyhow::{bail, Context, Result};
@@ -11,9 +12,9 @@ use std::path::Path;
 
 /// What chooses the tensions of a rollout.
 pub enum Drive<'a> {
-    /// Tensions in newtons, `[steps * 2]`.
+    /// Tensions in newtons, `[steps * m]`.
     Tensions(Vec<f32>),
-    /// Normalized actions in [-1, 1], `[steps * 2]`.
+    /// Normalized actions in [-1, 1], `[steps * act_dim]`.
     Actions(Vec<f32>),
     /// The deterministic policy.
     Policy { actor: &'a Actor, device: &'a Device },
@@ -22,14 +23,16 @@ pub enum Drive<'a> {
 }
 
 /// One step of a rollout (after the step).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RolloutRow {
     pub step: usize,
     pub time: f64,
-    pub p: V2,
-    pub v: V2,
-    pub a: V2,
-    pub tension: [f32; 2],
+    /// Position, velocity, acceleration (z = 0 for a planar robot).
+    pub p: V3,
+    pub v: V3,
+    pub a: V3,
+    /// One per cable.
+    pub tension: Vec<f32>,
     pub error: f32,
     pub reward: f32,
     /// The step ended the episode (a termination, or the last step allowed).
@@ -38,16 +41,23 @@ pub struct RolloutRow {
 
 /// Errors (naming `what`, exit code 2) unless `p` lies where an episode can be: inside the walls,
 /// or the box of the terminating workspaces.
-pub fn check_position(p: [f64; 2], cfg: &Config, what: &str) -> Result<(), ConfigError> {
+pub fn check_position(p: &[f64], cfg: &Config, what: &str) -> Result<(), ConfigError> {
+    let d = cfg.robot.dim();
+    if p.len() != d {
+        return Err(ConfigError::new(what, format!("{p:?} has {} coordinates, the robot's points {d}", p.len())));
+    }
     let (b, name) = match cfg.task.workspace {
         Workspace::Walls | Workspace::Terminate => (cfg.task.walls, "task.walls"),
         Workspace::Free => (cfg.task.free_box, "task.free_box"),
     };
-    if dynamics::outside(V2::from(p), &b) {
-        return Err(ConfigError::new(
-            what,
-            format!("{:?} lies outside the workspace ({name}: x in {:?}, y in {:?})", p, b.x, b.y),
-        ));
+    let out = if d == 2 {
+        dynamics::outside(V2::new(p[0], p[1]), &b)
+    } else {
+        robot::outside(V3::new(p[0], p[1], p[2]), &robot::Box3::from_config(&b), 3)
+    };
+    if out {
+        let z = b.z.map(|z| format!(", z in {z:?}")).unwrap_or_default();
+        return Err(ConfigError::new(what, format!("{:?} lies outside the workspace ({name}: x in {:?}, y in {:?}{z})", p, b.x, b.y)));
     }
     Ok(())
 }
@@ -55,18 +65,16 @@ pub fn check_position(p: [f64; 2], cfg: &Config, what: &str) -> Result<(), Confi
 /// Runs one episode of at most `steps` steps on a one-environment `backend` env; stops early
 /// when the episode terminates. The last row is the final state of the episode (never an
 /// auto-reset one).
-pub fn rollout(cfg: &Config, backend: Backend, start: [f64; 2], target: [f64; 2], steps: u32, drive: &Drive<'_>) -> Result<Vec<RolloutRow>> {
+pub fn rollout(cfg: &Config, backend: Backend, start: &[f64], target: &[f64], steps: u32, drive: &Drive<'_>) -> Result<Vec<RolloutRow>> {
     if steps == 0 {
         return Err(ConfigError::new("--steps", "must be at least 1").into());
     }
-    if !cfg.robot.is_planar_two_cable() {
-        let m = format!("cspr rollout runs the 2-cable planar robot only so far; this one has {} cables in {} dimensions", cfg.robot.cables(), cfg.robot.dim());
-        return Err(ConfigError::new("robot.anchors", m).into());
-    }
     check_position(start, cfg, "--start")?;
     check_position(target, cfg, "--target")?;
+    let (m, act_dim) = (cfg.robot.cables(), input_width(cfg, false));
     let open_loop_rows = match drive {
-        Drive::Tensions(v) | Drive::Actions(v) => Some(v.len() / ACT_DIM),
+        Drive::Tensions(v) => Some(v.len() / m),
+        Drive::Actions(v) => Some(v.len() / act_dim),
         _ => None,
     };
     if let Some(rows) = open_loop_rows {
@@ -77,15 +85,19 @@ pub fn rollout(cfg: &Config, backend: Backend, start: [f64; 2], target: [f64; 2]
     let mut cfg = cfg.clone();
     // One episode: no truncation inside the rollout.
     cfg.task.episode_steps = cfg.task.episode_steps.max(steps.saturating_add(1));
+    let planar2 = cfg.robot.is_planar_two_cable();
     let prm = Params::from_config(&cfg);
+    let rob = if planar2 { None } else { Some(Robot::from_config(&cfg)?) };
     let mut env = env::make_env(&cfg, backend, 1)?;
     env.set_record_tension(true);
-    let mut obs = env.reset_to(&[start], &[target])?;
+    let od = env.obs_dim();
+    let lift = |p: &[f64]| [p[0], p[1], p.get(2).copied().unwrap_or(0.0)];
+    let mut obs = env.reset_to3(&[lift(start)], &[lift(target)])?;
     let mut rows = Vec::with_capacity(steps as usize);
     for k in 0..steps as usize {
         let out = match drive {
-            Drive::Tensions(v) => env.step(Input::Tensions(&v[k * ACT_DIM..(k + 1) * ACT_DIM]))?,
-            Drive::Actions(v) => env.step(Input::Actions(&v[k * ACT_DIM..(k + 1) * ACT_DIM]))?,
+            Drive::Tensions(v) => env.step(Input::Tensions(&v[k * m..(k + 1) * m]))?,
+            Drive::Actions(v) => env.step(Input::Actions(&v[k * act_dim..(k + 1) * act_dim]))?,
             Drive::Policy { actor, device } => {
                 let a = policy_actions(actor, device, &obs).context("policy inference")?;
                 env.step(Input::Actions(&a))?
@@ -94,16 +106,23 @@ pub fn rollout(cfg: &Config, backend: Backend, start: [f64; 2], target: [f64; 2]
         };
         let done = out.done(0);
         // At the end of an episode the env has reset already: its final state is final_obs.
-        let o = if done { &out.final_obs[..OBS_DIM] } else { &out.obs[..OBS_DIM] };
+        let o = if done { &out.final_obs[..od] } else { &out.obs[..od] };
         let o: Vec<f64> = o.iter().map(|&x| x as f64).collect();
-        let (p, v, a) = dynamics::decode_observation(&o, &prm);
+        let (p, v, a) = match &rob {
+            None => {
+                let (p, v, a) = dynamics::decode_observation(&o, &prm);
+                let z = |u: V2| V3::new(u.x, u.y, 0.0);
+                (z(p), z(v), z(a))
+            }
+            Some(r) => robot::decode_observation(&o, r),
+        };
         rows.push(RolloutRow {
             step: k + 1,
             time: (k + 1) as f64 * cfg.task.dt,
             p,
             v,
             a,
-            tension: [out.tension[0], out.tension[1]],
+            tension: out.tension[..m].to_vec(),
             error: out.error[0],
             reward: out.reward[0],
             done,
@@ -116,21 +135,44 @@ pub fn rollout(cfg: &Config, backend: Backend, start: [f64; 2], target: [f64; 2]
     Ok(rows)
 }
 
-/// The rows as CSV: `step,time,x,y,vx,vy,ax,ay,t1,t2,error,reward`.
-pub fn write_csv(rows: &[RolloutRow], path: &Path) -> Result<()> {
-    let mut text = String::from("step,time,x,y,vx,vy,ax,ay,t1,t2,error,reward\n");
+/// Floats per row of an open-loop input: m tensions, or the action's width.
+pub fn input_width(cfg: &Config, tensions: bool) -> usize {
+    match (tensions, cfg.task.action) {
+        (false, crate::config::ActionMode::PdAccelResidual) => cfg.robot.dim(),
+        _ => cfg.robot.cables(),
+    }
+}
+
+/// The rows as CSV, columns per dimension and cable: `step,time,x,y[,z],vx,vy[,vz],ax,ay[,az],
+/// t1,..,tm,error,reward` (the paper's robot: `step,time,x,y,vx,vy,ax,ay,t1,t2,error,reward`).
+pub fn write_csv(rows: &[RolloutRow], dim: usize, path: &Path) -> Result<()> {
+    let axes = &["x", "y", "z"][..dim];
+    let m = rows.first().map_or(0, |r| r.tension.len());
+    let mut cols: Vec<String> = vec!["step".into(), "time".into()];
+    for prefix in ["", "v", "a"] {
+        cols.extend(axes.iter().map(|a| format!("{prefix}{a}")));
+    }
+    cols.extend((1..=m).map(|j| format!("t{j}")));
+    cols.extend(["error".into(), "reward".into()]);
+    let mut text = cols.join(",") + "\n";
     for r in rows {
-        text.push_str(&format!(
-            "{},{:.6},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},{:.6},{:.6},{:.9},{:.9}\n",
-            r.step, r.time, r.p.x, r.p.y, r.v.x, r.v.y, r.a.x, r.a.y, r.tension[0], r.tension[1], r.error, r.reward
-        ));
+        text.push_str(&format!("{},{:.6}", r.step, r.time));
+        for vec in [r.p, r.v, r.a] {
+            for k in 0..dim {
+                text.push_str(&format!(",{:.9}", vec[k]));
+            }
+        }
+        for t in &r.tension {
+            text.push_str(&format!(",{t:.6}"));
+        }
+        text.push_str(&format!(",{:.9},{:.9}\n", r.error, r.reward));
     }
     crate::io::write_atomic(path, text.as_bytes())
 }
 
-/// A CSV of two numbers per row (`a,b`; a header line allowed first), at least `steps` rows:
+/// A CSV of `width` numbers per row (`a,b`; a header line allowed first), at least `steps` rows:
 /// the first `steps` rows, flattened.
-pub fn read_pairs_csv(path: &Path, steps: u32) -> Result<Vec<f32>> {
+pub fn read_rows_csv(path: &Path, steps: u32, width: usize) -> Result<Vec<f32>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut v = Vec::new();
     for (ln, line) in text.lines().enumerate() {
@@ -141,15 +183,16 @@ pub fn read_pairs_csv(path: &Path, steps: u32) -> Result<Vec<f32>> {
         let cols: Vec<&str> = line.split(',').map(|c| c.trim()).collect();
         let parsed: Option<Vec<f32>> = cols.iter().map(|c| c.parse::<f32>().ok()).collect();
         match parsed {
-            Some(p) if p.len() == 2 => v.extend(p),
+            Some(p) if p.len() == width => v.extend(p),
             None if v.is_empty() && ln == 0 => continue,
-            _ => bail!("{}:{}: expected two numbers `a,b`, got `{line}`", path.display(), ln + 1),
+            _ if width == 2 => bail!("{}:{}: expected two numbers `a,b`, got `{line}`", path.display(), ln + 1),
+            _ => bail!("{}:{}: expected {width} numbers (one per column), got `{line}`", path.display(), ln + 1),
         }
     }
-    let rows = v.len() / 2;
+    let rows = v.len() / width;
     if rows < steps as usize {
         bail!("{} has {rows} rows, --steps asks for {steps}", path.display());
     }
-    v.truncate(steps as usize * 2);
+    v.truncate(steps as usize * width);
     Ok(v)
 }

@@ -252,6 +252,27 @@ fn bad_robots_exit_2_naming_the_field_and_write_nothing() {
     assert!(old.contains("anchor2"));
     let old = Config::from_toml(&old, "old.toml").unwrap();
     assert_eq!(old, config("paper-r3"));
+    // `cspr rollout` takes the robot's dimension, and names the argument otherwise.
+    let o = cspr_cmd()
+        .args(["rollout", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-8cable.toml"), "--start", "0.5,0.1", "--target", "0.4,0.0,0.2", "--steps", "5", "--controller", "pd", "--out"])
+        .arg(dir.path().join("r.csv"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--start"));
+    assert!(!dir.path().join("r.csv").exists());
+    let out = dir.path().join("r3.csv");
+    let o = cspr_cmd()
+        .args(["rollout", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-8cable.toml"), "--start", "0.5,0.1,-0.1", "--target", "0.4,0.0,0.2", "--steps", "400", "--controller", "pd", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), "step,time,x,y,z,vx,vy,vz,ax,ay,az,t1,t2,t3,t4,t5,t6,t7,t8,error,reward");
+    let last: Vec<f64> = lines.last().unwrap().split(',').map(|x| x.parse().unwrap()).collect();
+    assert!(last[19] < 1e-3, "the PD reaches its target in 2 s: error {}", last[19]);
     // APG refuses a robot its Jacobian does not cover, naming the field.
     let o = cspr_cmd()
         .args(["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-8cable.toml"), "--set", "train.algorithm=\"apg\"", "--out"])

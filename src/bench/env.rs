@@ -322,6 +322,27 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
                 loadavg: loadavg(),
             })
         }
+        Backend::Gpu if !cfg.robot.is_planar_two_cable() => {
+            // The robot kernel (shaders/robot.wgsl): the full step only (no bench kernels).
+            let ctx = GpuContext::shared()?;
+            let mut env = crate::env::gpu_robot::GpuRobotEnv::with_context(ctx.clone(), &cfg, envs)?;
+            let full = time_full(&mut env, steps)?;
+            Ok(BenchRow {
+                backend,
+                adapter: format!("{} ({}-D, {} cables)", ctx.adapter_name(), cfg.robot.dim(), cfg.robot.cables()),
+                integrator,
+                envs,
+                steps,
+                env_steps_per_s: full.0,
+                kernel_env_steps_per_s: None,
+                kernel_steps_per_dispatch: None,
+                workgroup_size: None,
+                mapped: Some(false),
+                env_steps_per_s_idle_est: full.1,
+                kernel_env_steps_per_s_idle_est: None,
+                loadavg: loadavg(),
+            })
+        }
         Backend::Gpu => {
             let ctx = GpuContext::shared()?;
             let mut env = bench_gpu_env(ctx.clone(), &cfg, envs, GpuEnvOptions::default())?;

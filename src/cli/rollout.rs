@@ -10,10 +10,10 @@ use std::path::PathBuf;
 pub(super) struct Args {
     #[command(flatten)]
     cfg: ConfigArgs,
-    #[arg(long, value_parser = parse_xy)]
-    start: [f64; 2],
-    #[arg(long, value_parser = parse_xy)]
-    target: [f64; 2],
+    #[arg(long, value_parser = parse_point)]
+    start: Point,
+    #[arg(long, value_parser = parse_point)]
+    target: Point,
     #[arg(long)]
     steps: u32,
     /// CSV of tensions in newtons, one row `t1,t2` per step.
@@ -36,17 +36,25 @@ pub(super) struct Args {
     out: PathBuf,
 }
 
-fn parse_xy(s: &str) -> Result<[f64; 2], String> {
+/// A point of 2 or 3 coordinates (one clap value, not a list of values).
+#[derive(Clone, Debug)]
+struct Point(Vec<f64>);
+
+/// `X,Y` (a planar robot) or `X,Y,Z` (a spatial one; the robot's dimension is checked later).
+fn parse_point(s: &str) -> Result<Point, String> {
     let parts: Vec<&str> = s.split(',').collect();
-    if parts.len() != 2 {
-        return Err(format!("expected X,Y, got `{s}`"));
+    if !(parts.len() == 2 || parts.len() == 3) {
+        return Err(format!("expected X,Y or X,Y,Z, got `{s}`"));
     }
-    let x: f64 = parts[0].trim().parse().map_err(|_| format!("`{}` is not a number", parts[0]))?;
-    let y: f64 = parts[1].trim().parse().map_err(|_| format!("`{}` is not a number", parts[1]))?;
-    if !(x.is_finite() && y.is_finite()) {
+    let mut v = Vec::with_capacity(parts.len());
+    for p in &parts {
+        let x: f64 = p.trim().parse().map_err(|_| format!("`{p}` is not a number"))?;
+        v.push(x);
+    }
+    if v.iter().any(|x| !x.is_finite()) {
         return Err(format!("`{s}` is not finite"));
     }
-    Ok([x, y])
+    Ok(Point(v))
 }
 
 pub(super) fn run(a: Args) -> Result<()> {
@@ -63,13 +71,13 @@ pub(super) fn run(a: Args) -> Result<()> {
         cfg.task.dt = dt;
     }
     let drive = match (&a.tensions, &a.actions, &policy, a.controller) {
-        (Some(p), _, _, _) => Drive::Tensions(rollout::read_pairs_csv(p, a.steps)?),
-        (_, Some(p), _, _) => Drive::Actions(rollout::read_pairs_csv(p, a.steps)?),
+        (Some(p), _, _, _) => Drive::Tensions(rollout::read_rows_csv(p, a.steps, rollout::input_width(&cfg, true))?),
+        (_, Some(p), _, _) => Drive::Actions(rollout::read_rows_csv(p, a.steps, rollout::input_width(&cfg, false))?),
         (_, _, Some(p), _) => Drive::Policy { actor: &p.actor, device: &device },
         (_, _, _, Some(Controller::Pd)) => Drive::Pd(&cfg.control),
         _ => bail!("rollout needs one of --tensions, --actions, --policy, --controller"),
     };
     let backend = a.backend.map(Backend::from).unwrap_or(cfg.train.backend);
-    let rows = rollout::rollout(&cfg, backend, a.start, a.target, a.steps, &drive)?;
-    rollout::write_csv(&rows, &a.out)
+    let rows = rollout::rollout(&cfg, backend, &a.start.0, &a.target.0, a.steps, &drive)?;
+    rollout::write_csv(&rows, cfg.robot.dim(), &a.out)
 }

@@ -295,6 +295,23 @@ pub fn observation(s: &RState, r: &Robot, out: &mut [f64]) {
     }
 }
 
+/// Position, velocity and acceleration back from an observation (the inverse of `observation`).
+pub fn decode_observation(o: &[f64], r: &Robot) -> (V3, V3, V3) {
+    let d = r.dim;
+    let part = |k: usize| {
+        let mut x = V3::zeros();
+        for i in 0..d {
+            x[i] = o[k * d + i];
+        }
+        x
+    };
+    let (first, v, acc, target) = (part(0), part(1), part(2), part(3));
+    match r.base.observation {
+        Observation::Paper => (first, v, acc),
+        Observation::Relative => (target - first / r.base.obs_error_scale, v, acc * r.gravity.norm().max(1e-12)),
+    }
+}
+
 /// The PD reference at the state's time: the target at rest (`step`; a path's reference with
 /// its velocity), or the quintic from the episode's start.
 pub fn pd_reference(s: &RState, r: &Robot, ctrl: &ControlConfig) -> (V3, V3, V3) {

@@ -69,7 +69,7 @@ fn a_rollout_ends_on_the_terminal_state() {
     let dev = Device::Cpu;
     for workspace in [Workspace::Terminate, Workspace::Free] {
         let cfg = config(workspace);
-        let rows = rollout(&cfg, Backend::Cpu, [0.5, 0.0], [0.5, 0.1], 400, &Drive::Policy { actor: &actor, device: &dev }).unwrap();
+        let rows = rollout(&cfg, Backend::Cpu, &[0.5, 0.0], &[0.5, 0.1], 400, &Drive::Policy { actor: &actor, device: &dev }).unwrap();
         let last = rows.last().unwrap();
         assert!(last.done, "{workspace:?}: the episode ends");
         assert!(rows.len() < 400, "{workspace:?}: stops at the termination");
@@ -84,7 +84,7 @@ fn rollout_refuses_positions_outside_the_workspace() {
     let cfg = Config::default();
     let drive = Drive::Pd(&cfg.control);
     for (start, target, what) in [([5.0, 9.0], [0.5, 0.0], "--start"), ([0.5, 0.0], [0.5, 0.9], "--target")] {
-        let e = rollout(&cfg, Backend::Cpu, start, target, 10, &drive).unwrap_err();
+        let e = rollout(&cfg, Backend::Cpu, &start, &target, 10, &drive).unwrap_err();
         let ce = e.downcast_ref::<cspr::config::ConfigError>().expect("a ConfigError (exit code 2)");
         assert_eq!(ce.source_name, what);
         assert!(ce.message.contains("outside the workspace"), "{}", ce.message);

@@ -157,11 +157,14 @@ fn advance_follows_the_policys_rollout() {
     let (alive, taken) = advance(learner.actor(), &mut states, steps, &prm, &pool()).unwrap();
     assert_eq!((alive, taken), (vec![true], steps as u64));
     let drive = Drive::Policy { actor: learner.actor(), device: &Device::Cpu };
-    let rows = rollout(&cfg, Backend::Cpu, start, target, steps as u32, &drive).unwrap();
+    let rows = rollout(&cfg, Backend::Cpu, &start, &target, steps as u32, &drive).unwrap();
     let last = rows.last().unwrap();
+    // The rollout's rows are 3-vectors (z = 0 in the plane).
+    assert_eq!(last.p.z, 0.0);
+    let last_p = V2::new(last.p.x, last.p.y);
     // The rollout reports positions through the f32 observation.
-    assert!((last.p - states[0].p).norm() < 1e-5, "advance at {:?}, the rollout at {:?}", states[0].p, last.p);
-    assert!((last.p - V2::from(start)).norm() > 1e-3, "the policy did not move");
+    assert!((last_p - states[0].p).norm() < 1e-5, "advance at {:?}, the rollout at {:?}", states[0].p, last_p);
+    assert!((last_p - V2::from(start)).norm() > 1e-3, "the policy did not move");
 }
 
 /// A saved learner loads to the same parameters, optimizer state and counters, and both then

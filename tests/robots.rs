@@ -283,3 +283,47 @@ fn bad_robots_exit_2_naming_the_field_and_write_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("`train.algorithm`"));
     assert!(!Path::new(&dir.path().join("apg")).exists());
 }
+
+#[test]
+fn a_spatial_robots_policy_exports_with_its_robot_and_runs() {
+    let mut cfg = config("spatial-8cable");
+    cfg.sac.actor_hidden = vec![16, 16];
+    cfg.sac.matmul = cspr::config::MatmulPrecision::F32;
+    cfg.task.episode_steps = 50;
+    let dev = candle_core::Device::Cpu;
+    let learner = cspr::sac::Learner::new(12, 8, &cfg.sac, &dev, 3).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.safetensors");
+    let meta = cspr::policy::metadata(&cfg);
+    learner.export_actor(&path, meta.clone()).unwrap();
+    for (k, v) in [("robot", "point_mass_3d_8_cables"), ("dim", "3"), ("cables", "8"), ("obs_dim", "12"), ("act_dim", "8"), ("gravity", "[9.81, 0.0, 0.0]")] {
+        assert_eq!(meta.get(k).map(String::as_str), Some(v), "metadata {k}");
+    }
+    assert!(!meta.contains_key("anchor1"), "anchor1/anchor2 are the planar 2-cable robot's keys");
+    let anchors: Vec<Vec<f64>> = serde_json::from_str(&meta["anchors"]).unwrap();
+    assert_eq!(anchors, cfg.robot.anchors);
+    let t_min: Vec<f64> = serde_json::from_str(&meta["t_min_each"]).unwrap();
+    let t_hi: Vec<f64> = serde_json::from_str(&meta["t_hi_each"]).unwrap();
+    assert_eq!((t_min, t_hi), (vec![1.0; 8], vec![20.0; 8]));
+    let wb: Vec<[f64; 2]> = serde_json::from_str(&meta["workspace_box"]).unwrap();
+    assert_eq!(wb, vec![[0.1, 0.9], [-0.4, 0.4], [-0.4, 0.4]]);
+    // The file runs in cspr's closed loop (its embedded config says which robot), on both backends.
+    let (actor, _) = cspr::sac::Actor::load_exported(&path, &dev).unwrap();
+    assert_eq!((actor.obs_dim(), actor.act_dim()), (12, 8));
+    for backend in ["cpu", "gpu"] {
+        let o = cspr_cmd()
+            .args(["eval", "--policy"])
+            .arg(&path)
+            .args(["--episodes", "4", "--json", "--set", &format!("eval.backend=\"{backend}\"")])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        if backend == "gpu" && !o.status.success() && err.contains("adapter") {
+            continue; // no GPU adapter here (gpu_common's skip, for the CLI)
+        }
+        assert!(o.status.success(), "{backend}: {err}");
+        let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(j["all"]["episodes"], 4, "{backend}");
+        assert!(j["infeasible_step_fraction"].is_number(), "{backend}: the allocation's infeasible steps are reported");
+    }
+}

@@ -89,7 +89,8 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
         m.insert("anchor1".into(), arr([r.anchors[0][0], r.anchors[0][1]]));
         m.insert("anchor2".into(), arr([r.anchors[1][0], r.anchors[1][1]]));
         m.insert("gravity".into(), arr([r.gravity[0], r.gravity[1]]));
-        } else {
+        m.insert("workspace_box".into(), format!("[{}, {}]", arr(walls.x), arr(walls.y)));
+    } else {
         m.insert("gravity".into(), list(&r.gravity));
         let axes: Vec<String> = (0..d).map(|k| arr(walls.axis(k))).collect();
         m.insert("workspace_box".into(), format!("[{}]", axes.join(", ")));
@@ -98,7 +99,6 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
     m.insert("dt".into(), format!("{:?}", t.dt));
     m.insert("integrator".into(), word(&t.integrator));
     m.insert("workspace".into(), word(&t.workspace));
-    m.insert("workspace_box".into(), format!("[{}, {}]", arr(walls.x), arr(walls.y)));
     m.insert("episode_steps".into(), t.episode_steps.to_string());
     let actor = cfg.actor_shape();
     m.insert("activation".into(), word(&actor.activation));

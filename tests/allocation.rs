@@ -1,10 +1,12 @@
 //! The tension distribution (`env::allocation`) against clarabel, an interior-point QP solver, on
-//! random geometries and wrenches: planar 4 cables, spatial 4 (hung from the top corners) and 8
-//! (cube corners) cables, random 3 x m and 6 x 8 matrices. Feasible wrenches: within 1e-6 N of
+//! random geometries and wrenches: planar 2 and 4 cables, spatial 4 (hung from the top corners)
+//! and 8 (frame corners) cables, random 3 x m and 6 x 8 matrices (tests/allocation_common). Feasible wrenches: within 1e-6 N of
 //! clarabel's min |t - t_mid|^2 and A t = f to 1e-9; infeasible ones: a residual no worse than
 //! clarabel's bounded least squares beyond 1e-6. Also: the 2-cable robot's exact allocation
 //! (`control::box_lsq_tensions`) to 1e-9, `holdable` against `dynamics::holdable`, and the
-//! degenerate cases (rank-deficient A, t_min = t_max, f = 0, non-finite input).
+//! degenerate cases (rank-deficient A, t_min = t_max, f = 0, non-finite input), and the improved
+//! closed form checked against the QP (feasible where it answers, never nearer t_mid).
+#![allow(clippy::needless_range_loop)]
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use cspr::config::Config;

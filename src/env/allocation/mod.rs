@@ -13,9 +13,12 @@
 //! This is the QP (minimum distance to the middle of the range) that CASPR offers among its
 //! tension solvers; the closed-form method (Pott, Bruckmann, Mikelsons, "Closed-form force
 //! distribution for parallel wire robots", Computational Kinematics 2009) solves the same problem
-//! without the box and then clips, and its improved variant (Pott, Computational Kinematics 2014)
-//! iterates that ([`improved_closed_form`], here to compare against); neither is the QP optimum
-//! once a limit is active, which is why the exact method is the one to use.
+//! without the box and fails when a limit is crossed, and its improved variant (Pott,
+//! Computational Kinematics 2014) then fixes the worst cable on its limit and repeats
+//! ([`improved_closed_form`], here to compare against); neither is the QP optimum once a limit
+//! is active, which is why the exact method is the one to use. Where the bounded least-squares
+//! minimiser is not unique (only where the free columns at the nearest force are dependent) the
+//! infeasible answer is phase 1's, not the one of them nearest t_mid.
 //!
 //! Method, in two phases, both active-set methods on fixed-size arrays (no allocation, a stated
 //! bound on the iterations, so the WGSL twin `shaders/allocation.wgsl` follows it line for line):
@@ -41,6 +44,8 @@
 //! freed. Iterations per phase are capped at [`iteration_bound`]`(n, m)` (8 m + 8); a run that hits
 //! the cap still returns tensions inside the box, with `converged = false` (never seen on the
 //! tests' random cases, whose maxima `tests/allocation.rs` prints).
+// Index loops over 0..n and 0..m on purpose: they mirror the WGSL twin line for line.
+#![allow(clippy::needless_range_loop)]
 use thiserror::Error;
 
 mod closed_form;

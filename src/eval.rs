@@ -43,6 +43,12 @@ pub struct EvalSet {
     pub holdable: Vec<bool>,
 }
 
+/// The seed of the selection set (`train.select_best`, `cspr tune-pd`): the next after the
+/// evaluation set's, so the two sets share no pair and nothing is chosen on the reported set.
+pub fn selection_seed(cfg: &Config) -> u64 {
+    cfg.eval.seed.wrapping_add(1)
+}
+
 impl EvalSet {
     pub fn from_config(cfg: &Config, episodes: usize, seed: u64) -> Self {
         let prm = Params::from_config(cfg);
@@ -147,7 +153,40 @@ pub struct EvalReport {
     /// Per episode final error (m), in set order; not in the JSON.
     #[serde(skip)]
     pub final_errors: Vec<f64>,
+    /// Every episode's own figures, in set order (`eval_episodes.csv`); not in the JSON.
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeResult>,
 }
+
+/// One start/target pair's episode: the figures `SubsetMetrics` aggregates, before aggregation.
+/// Over the rows of a subset, `mean_error`, `final_error`, `final_spread` and `at_limit_fraction`
+/// average to the subset's figures, `success` and `terminated` count to its rates, the settled
+/// rows' `settle_time_s` average to its settle time, the largest `peak_tension` is its peak; its
+/// `tension_change` is over all steps of all episodes (the rows' mean when none terminated).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeResult {
+    /// Position in the set (0-based).
+    pub episode: usize,
+    pub start: [f64; 2],
+    pub target: [f64; 2],
+    pub holdable: bool,
+    pub mean_error: f64,
+    pub final_error: f64,
+    pub success: bool,
+    /// None: the error never stayed under the threshold.
+    pub settle_time_s: Option<f64>,
+    pub final_spread: f64,
+    pub peak_tension: f64,
+    pub at_limit_fraction: f64,
+    pub tension_change: f64,
+    /// The episode ended in a terminal state (it left the workspace, or its state was not
+    /// finite), at step `terminated_step` (1-based, as in eval_steps.csv).
+    pub terminated: bool,
+    pub terminated_step: Option<u32>,
+}
+
+/// The header of `eval_episodes.csv` (positions in m, errors in m, tensions in N).
+pub const EPISODES_CSV_HEADER: &str = "episode,start_x,start_y,target_x,target_y,holdable,mean_error,final_error,success,settle_time_s,final_spread,peak_tension,at_limit_fraction,tension_change,terminated,terminated_step";
 
 /// Per-episode accumulators, streamed step by step.
 #[derive(Clone, Default)]
@@ -165,6 +204,19 @@ struct EpisodeAcc {
     /// The error at the terminal state, once the episode has terminated (the env has reset
     /// since: its later steps are not this episode's).
     ended: Option<f64>,
+    /// The step (1-based) it terminated at.
+    ended_step: Option<u32>,
+}
+
+impl EpisodeAcc {
+    /// When the episode settles: 0 if it never left the threshold, None if it was above at the end.
+    fn settle_time(&self, steps: u32, dt: f64) -> Option<f64> {
+        match self.last_above {
+            None => Some(0.0),
+            Some(k) if k + 1 < steps => Some((k + 1) as f64 * dt),
+            Some(_) => None,
+        }
+    }
 }
 
 /// Run every pair of `set` for one full episode on `env` (which must hold `set.len()` envs).
@@ -199,6 +251,7 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             let e = a.ended.unwrap_or(out.error[i] as f64);
             if live && out.flags[i] & FLAG_TERMINATED != 0 {
                 a.ended = Some(e);
+                a.ended_step = Some(k + 1);
             }
             step_sum += e;
             a.sum_error += e;
@@ -249,6 +302,26 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
     };
     let all = subset(&|_| true);
     let holdable = subset(&|i| set.holdable[i]);
+    let episodes = acc
+        .iter()
+        .enumerate()
+        .map(|(i, a)| EpisodeResult {
+            episode: i,
+            start: set.starts[i],
+            target: set.targets[i],
+            holdable: set.holdable[i],
+            mean_error: a.sum_error / steps as f64,
+            final_error: final_errors[i],
+            success: final_errors[i] < thr,
+            settle_time_s: a.settle_time(steps, prm.dt),
+            final_spread: final_spreads[i],
+            peak_tension: a.peak_tension,
+            at_limit_fraction: a.at_limit_steps as f64 / steps as f64,
+            tension_change: a.sum_tension_change / a.tension_changes.max(1) as f64,
+            terminated: a.ended.is_some(),
+            terminated_step: a.ended_step,
+        })
+        .collect();
     Ok(EvalReport {
         driver: driver.name().into(),
         backend: env.describe(),
@@ -261,6 +334,7 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
         per_step_mean_error: per_step,
         final_errors,
+        episodes,
     })
 }
 
@@ -276,14 +350,7 @@ fn summarize(idx: &[usize], acc: &[EpisodeAcc], final_errors: &[f64], steps: u32
     } else {
         0.5 * (finals[finals.len() / 2 - 1] + finals[finals.len() / 2])
     };
-    let settle: Vec<f64> = idx
-        .iter()
-        .filter_map(|&i| match acc[i].last_above {
-            None => Some(0.0),
-            Some(k) if k + 1 < steps => Some((k + 1) as f64 * dt),
-            Some(_) => None,
-        })
-        .collect();
+    let settle: Vec<f64> = idx.iter().filter_map(|&i| acc[i].settle_time(steps, dt)).collect();
     SubsetMetrics {
         episodes: idx.len(),
         mean_error: idx.iter().map(|&i| acc[i].sum_error / steps as f64).sum::<f64>() / m,
@@ -308,6 +375,44 @@ pub fn write_per_step_csv(report: &EvalReport, path: &std::path::Path) -> Result
         text.push_str(&format!("{},{:.6},{:.9}\n", k + 1, (k + 1) as f64 * report.dt, e));
     }
     crate::io::write_atomic(path, text.as_bytes())
+}
+
+/// Write every episode's figures as CSV ([`EPISODES_CSV_HEADER`]), one row per start/target
+/// pair in set order; numbers in full precision (they parse back to their bits), booleans as
+/// true/false, an empty field where there is no value.
+pub fn write_episodes_csv(report: &EvalReport, path: &std::path::Path) -> Result<()> {
+    let opt = |v: Option<String>| v.unwrap_or_default();
+    let mut text = format!("{EPISODES_CSV_HEADER}\n");
+    for e in &report.episodes {
+        text.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            e.episode,
+            e.start[0],
+            e.start[1],
+            e.target[0],
+            e.target[1],
+            e.holdable,
+            e.mean_error,
+            e.final_error,
+            e.success,
+            opt(e.settle_time_s.map(|s| s.to_string())),
+            e.final_spread,
+            e.peak_tension,
+            e.at_limit_fraction,
+            e.tension_change,
+            e.terminated,
+            opt(e.terminated_step.map(|k| k.to_string())),
+        ));
+    }
+    crate::io::write_atomic(path, text.as_bytes())
+}
+
+/// The files every evaluation that is kept writes into `dir`: `eval_steps.csv` (the mean error at
+/// every step) and `eval_episodes.csv` (one row per pair); eval.json is the caller's (a training
+/// run adds its own fields to it).
+pub fn write_eval_tables(report: &EvalReport, dir: &std::path::Path) -> Result<()> {
+    write_per_step_csv(report, &dir.join("eval_steps.csv"))?;
+    write_episodes_csv(report, &dir.join("eval_episodes.csv"))
 }
 
 /// The report as `cspr eval` prints it.

@@ -127,3 +127,89 @@ fn pairs_from_a_csv_file_evaluate_like_the_seeded_set() {
     assert!(e.contains("absent.csv"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// eval_episodes.csv as read back: one map per row, header -> field.
+fn read_episodes_csv(path: &std::path::Path) -> Vec<std::collections::HashMap<String, String>> {
+    let mut r = csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    assert_eq!(header.join(","), cspr::eval::EPISODES_CSV_HEADER);
+    r.records().map(|rec| header.iter().cloned().zip(rec.unwrap().iter().map(String::from)).collect()).collect()
+}
+
+fn close(a: f64, b: f64, what: &str) {
+    assert!((a - b).abs() <= 1e-12 * b.abs().max(1e-9), "{what}: rows give {a}, eval.json {b}");
+}
+
+/// `cspr eval --out` writes one row per pair beside eval.json, and the rows aggregate to its
+/// figures: means of the errors, counts of success and termination, the largest peak tension.
+#[test]
+fn eval_out_writes_one_row_per_pair_that_aggregate_to_eval_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pd");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["eval", "--controller", "pd", "--backend", "cpu", "--episodes", "24", "--set", "task.episode_steps=600", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    let rows = read_episodes_csv(&out.join("eval_episodes.csv"));
+    assert_eq!(rows.len(), 24);
+    let set = EvalSet::from_config(&Config::embedded_default().unwrap(), 24, Config::embedded_default().unwrap().eval.seed);
+    let num = |r: &std::collections::HashMap<String, String>, k: &str| -> f64 { r[k].parse().unwrap_or_else(|_| panic!("{k} = {:?}", r[k])) };
+    let yes = |r: &std::collections::HashMap<String, String>, k: &str| -> bool { r[k].parse().unwrap_or_else(|_| panic!("{k} = {:?}", r[k])) };
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["episode"], i.to_string());
+        assert_eq!([num(r, "start_x"), num(r, "start_y")], set.starts[i], "pair {i}'s start, to the bit");
+        assert_eq!([num(r, "target_x"), num(r, "target_y")], set.targets[i]);
+        assert_eq!(yes(r, "holdable"), set.holdable[i]);
+    }
+    for (subset, keep) in [("all", &(|_: &std::collections::HashMap<String, String>| true) as &dyn Fn(&_) -> bool), ("holdable", &|r| yes(r, "holdable"))] {
+        let rs: Vec<_> = rows.iter().filter(|r| keep(r)).collect();
+        let m = rs.len() as f64;
+        let s = &e[subset];
+        assert_eq!(s["episodes"].as_u64(), Some(rs.len() as u64));
+        let mean = |k: &str| rs.iter().map(|r| num(r, k)).sum::<f64>() / m;
+        for k in ["mean_error", "final_error", "final_spread", "at_limit_fraction", "tension_change"] {
+            close(mean(k), s[k].as_f64().unwrap(), &format!("{subset}.{k}"));
+        }
+        close(rs.iter().filter(|r| yes(r, "success")).count() as f64 / m, s["success_rate"].as_f64().unwrap(), "success_rate");
+        close(rs.iter().filter(|r| yes(r, "terminated")).count() as f64 / m, s["terminated_fraction"].as_f64().unwrap(), "terminated_fraction");
+        let peak = rs.iter().map(|r| num(r, "peak_tension")).fold(0.0, f64::max);
+        assert_eq!(peak, s["peak_tension"].as_f64().unwrap());
+        let settled: Vec<f64> = rs.iter().filter(|r| !r["settle_time_s"].is_empty()).map(|r| num(r, "settle_time_s")).collect();
+        close(settled.len() as f64 / m, s["settled_fraction"].as_f64().unwrap(), "settled_fraction");
+        if !settled.is_empty() {
+            close(settled.iter().sum::<f64>() / settled.len() as f64, s["settle_time_s"].as_f64().unwrap(), "settle_time_s");
+        }
+    }
+    // The PD holds every holdable target: a real mix of successes to count, no termination.
+    assert!(rows.iter().any(|r| yes(r, "success")) && rows.iter().all(|r| !yes(r, "terminated") && r["terminated_step"].is_empty()));
+}
+
+/// An episode that leaves the workspace is marked in its row, with the step it ended at.
+#[test]
+fn episodes_that_leave_the_workspace_are_marked_with_their_step() {
+    let actor = falling_actor();
+    let dev = Device::Cpu;
+    let cfg = config(Workspace::Free);
+    let set = EvalSet::from_config(&cfg, 6, 99);
+    let mut env = cspr::env::make_env(&cfg, Backend::Cpu, set.len()).unwrap();
+    let r = evaluate(&cfg, env.as_mut(), &Driver::Policy { actor: &actor, device: &dev }, &set).unwrap();
+    assert_eq!(r.episodes.len(), 6);
+    let dir = tempfile::tempdir().unwrap();
+    cspr::eval::write_episodes_csv(&r, &dir.path().join("e.csv")).unwrap();
+    let rows = read_episodes_csv(&dir.path().join("e.csv"));
+    for (i, (ep, row)) in r.episodes.iter().zip(&rows).enumerate() {
+        assert!(ep.terminated && row["terminated"] == "true", "pair {i} falls out");
+        let k = ep.terminated_step.expect("the step it left at");
+        assert!(k > 1 && k < cfg.task.episode_steps, "pair {i} left at step {k}");
+        assert_eq!(row["terminated_step"], k.to_string());
+        assert_eq!(ep.final_error, r.final_errors[i]);
+        // Free fall from rest: x - x0 = g t^2 / 2 reaches the box's edge at x = 3 at step k.
+        let t = k as f64 * cfg.task.dt;
+        let x0 = set.starts[i][0];
+        let fallen = 0.5 * 9.81 * t * t;
+        assert!((x0 + fallen - 3.0).abs() < 0.1, "pair {i}: left at {k} ({t} s), from x0 = {x0}: fell {fallen} m");
+    }
+}

@@ -189,3 +189,79 @@ fn shipped_report_specs_parse_and_name_only_groups_of_shipped_configs() {
     }
     assert!(specs >= 3, "expected the shipped report specs, found {specs}");
 }
+
+/// The summary's provenance table: a run with a recorded run.json shows what made it, a resumed
+/// one how its last process ended, a backfilled one says so, and a run from before provenance
+/// (run.json with group and seed only) shows "-".
+#[test]
+fn the_summary_shows_each_runs_provenance_and_dashes_for_old_runs() {
+    let root = tempfile::tempdir().unwrap();
+    let runs = root.path().join("runs");
+    let new = runs.join("new/seed-0");
+    let old = runs.join("old/seed-1");
+    let back = runs.join("back/seed-2");
+    fake_run(&new, "fast", 0, 0.01, 4);
+    fake_run(&old, "fast", 1, 0.02, 4);
+    fake_run(&back, "fast", 2, 0.03, 4);
+    let prov = serde_json::json!({
+        "source": "recorded", "cspr_version": "0.1.0", "git_commit": "0123456789abcdef0123", "git_dirty": true,
+        "cpu_model": "Test CPU | 9000", "cpu_features": ["avx2", "fma"], "matmul_requested": "bf16", "matmul_ran": "f32",
+        "threads": 2, "env_backend": "gpu", "adapter": "llvmpipe (Vulkan)", "learner_device": "cpu",
+        "command_line": ["cspr", "train"], "started_utc": "2026-12-22T01:30:00Z", "ended_utc": null,
+        "planned_env_steps": 16000, "done_env_steps": null, "stopped_by": null });
+    let mut resume = prov.clone();
+    resume["started_utc"] = "2026-12-22T02:00:00Z".into();
+    resume["ended_utc"] = "2026-12-22T02:01:00Z".into();
+    resume["done_env_steps"] = 16000.into();
+    resume["stopped_by"] = "max_wall_s".into();
+    let run_json = serde_json::json!({ "group": "fast", "seed": 0, "provenance": prov, "resumes": [resume] });
+    std::fs::write(new.join("run.json"), run_json.to_string()).unwrap();
+    let backfilled = serde_json::json!({ "group": "fast", "seed": 2, "provenance": {
+        "source": "backfilled: REPRODUCTION.md's table", "cspr_version": "0.1.0", "git_commit": null, "git_dirty": null,
+        "cpu_model": null, "cpu_features": [], "matmul_requested": "bf16", "matmul_ran": "f32", "threads": null,
+        "env_backend": "gpu", "adapter": null, "learner_device": "cpu", "command_line": [], "started_utc": null,
+        "ended_utc": null, "planned_env_steps": 16000, "done_env_steps": null, "stopped_by": null } });
+    std::fs::write(back.join("run.json"), backfilled.to_string()).unwrap();
+    let out = root.path().join("out");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["report".as_ref(), runs.as_os_str(), "--out".as_ref(), out.as_os_str()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && !err.contains("skipping"), "{err}");
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    let table = &md[md.find("Provenance").expect("a provenance table")..];
+    let row = |dir: &Path| -> Vec<String> {
+        let line = table.lines().find(|l| l.starts_with(&format!("| {} |", dir.display()))).unwrap_or_else(|| panic!("no row for {}: {table}", dir.display()));
+        line.trim_matches('|').split('|').map(|c| c.trim().to_string()).collect()
+    };
+    let header: Vec<String> = table.lines().find(|l| l.starts_with("| run |")).unwrap().trim_matches('|').split('|').map(|c| c.trim().to_string()).collect();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}: {header:?}"));
+    let r = row(&new);
+    assert_eq!(r[col("group")], "fast");
+    assert_eq!(r[col("seed")], "0");
+    assert_eq!(r[col("cspr (commit)")], "0.1.0 (0123456789, dirty)");
+    assert_eq!(r[col("cpu")], "Test CPU / 9000", "a | inside a cell would split the row");
+    assert_eq!(r[col("matmul asked / ran")], "bf16 / f32");
+    assert_eq!(r[col("threads")], "2");
+    assert_eq!(r[col("adapter")], "llvmpipe (Vulkan)");
+    assert_eq!(r[col("backend")], "gpu");
+    assert_eq!(r[col("started (UTC)")], "2026-12-22T01:30:00Z", "the run's start, not its resume's");
+    assert_eq!(r[col("stopped by")], "max_wall_s", "how the last process ended");
+    assert_eq!(r[col("resumes")], "1");
+    let r = row(&old);
+    assert_eq!(r.len(), header.len());
+    for c in ["cspr (commit)", "cpu", "matmul asked / ran", "threads", "adapter", "backend", "started (UTC)", "stopped by"] {
+        assert_eq!(r[col(c)], "-", "{c} of a run without provenance");
+    }
+    let r = row(&back);
+    assert_eq!(r[col("cspr (commit)")], "0.1.0 [backfilled]");
+    assert_eq!((r[col("threads")].as_str(), r[col("cpu")].as_str()), ("-", "-"), "null facts show as -");
+    // summary.json carries the same facts.
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let run = s["runs"].as_array().unwrap().iter().find(|r| r["seed"] == 0).unwrap();
+    assert_eq!(run["provenance"]["matmul_ran"], "f32");
+    assert_eq!(run["provenance"]["resumes"], 1);
+    let run = s["runs"].as_array().unwrap().iter().find(|r| r["seed"] == 1).unwrap();
+    assert!(run["provenance"]["cspr_version"].is_null());
+}

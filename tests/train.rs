@@ -194,6 +194,18 @@ fn sigkill_then_resume(root: PathBuf, sets: &[&str], (ckpt, files): (&str, &[&st
     let ea = read_json(&a.join("eval.json"));
     let eb = read_json(&b.join("eval.json"));
     assert_eq!(ea["all"], eb["all"]);
+    // run.json keeps the killed process's record as it was and adds the resume's.
+    let run = read_json(&b.join("run.json"));
+    let (first, resumes) = (&run["provenance"], run["resumes"].as_array().expect("the resume is recorded"));
+    assert_eq!(resumes.len(), 1);
+    assert!(first["ended_utc"].is_null() && first["stopped_by"].is_null(), "the killed process never ended: {first}");
+    assert_eq!(first["from_env_steps"], 0);
+    let r = &resumes[0];
+    assert!(r["from_env_steps"].as_u64().unwrap() > 0, "resumed from a checkpoint: {r}");
+    assert_eq!(r["stopped_by"], "steps");
+    assert_eq!(r["done_env_steps"], ea["env_steps"]);
+    assert!(r["command_line"].as_array().unwrap().iter().any(|x| x == "--resume"));
+    assert!(r["started_utc"].as_str().unwrap() >= first["started_utc"].as_str().unwrap());
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -405,5 +417,114 @@ fn seeds_side_by_side_each_get_their_own_run_and_log() {
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a run"));
     assert_eq!(std::fs::read(base.join("seed-3/policy.safetensors")).unwrap(), before);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The main job ends on its step budget, whatever the machine's load: no wall-clock cap in the
+/// embedded default (a cap stays available as an option).
+#[test]
+fn the_embedded_default_ends_on_its_step_budget() {
+    let cfg = cspr::config::Config::embedded_default().unwrap();
+    assert_eq!(cfg.train.max_wall_s, 0.0, "fast.toml must not stop on wall time");
+    assert_eq!((cfg.train.stop_final_error, cfg.train.stop_success), (0.0, 0.0), "nor on an evaluation");
+    assert!(cfg.train.total_env_steps >= 100_000, "a budget that trains: {}", cfg.train.total_env_steps);
+}
+
+/// The embedded default, shortened: the same config and thread count give the same policy bytes
+/// twice, and the run records what made it (run.json), how it ended (eval.json) and every
+/// evaluation episode (eval_episodes.csv).
+#[test]
+fn two_runs_of_the_default_give_the_same_bytes_and_record_their_provenance() {
+    let root = tmpdir("twice");
+    let sets = [
+        "train.total_env_steps=4800",
+        "train.eval_interval=2400",
+        "train.log_interval=1600",
+        "eval.episodes=12",
+        "eval.select_episodes=6",
+        "task.episode_steps=400",
+        "train.threads=1",
+    ];
+    let dirs = [root.join("a"), root.join("b")];
+    for d in &dirs {
+        let out = train_cmd(d, &sets).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "run failed: {err}");
+        assert!(err.trim_end().ends_with("ended on its step budget: 4800 of 4800 planned env steps"), "the printout ends with how the run ended: {err}");
+    }
+    let bytes = |d: &Path| std::fs::read(d.join("policy.safetensors")).unwrap();
+    assert!(bytes(&dirs[0]) == bytes(&dirs[1]), "two identical runs exported different policies");
+
+    let e = read_json(&dirs[0].join("eval.json"));
+    assert_eq!((e["planned_env_steps"].as_u64(), e["done_env_steps"].as_u64(), e["stopped_by"].as_str()), (Some(4800), Some(4800), Some("steps")));
+
+    let run = read_json(&dirs[0].join("run.json"));
+    assert_eq!((run["group"].as_str(), run["seed"].as_u64()), (Some("fast"), Some(7)));
+    assert!(run.get("resumes").is_none(), "a run that was not resumed lists no resumes");
+    let p = &run["provenance"];
+    assert_eq!(p["source"], "recorded");
+    assert_eq!(p["cspr_version"], env!("CARGO_PKG_VERSION"));
+    // Built from this repository: a 40-digit commit and a known dirty flag.
+    let commit = p["git_commit"].as_str().expect("the commit cspr was built from");
+    assert!(commit.len() == 40 && commit.chars().all(|c| c.is_ascii_hexdigit()), "{commit}");
+    assert!(p["git_dirty"].is_boolean());
+    assert_eq!(p["threads"], 1, "the threads asked for");
+    assert_eq!(p["matmul_requested"], "bf16", "fast.toml asks for bf16");
+    let amx = cspr::sac::kernels::amx::amx_available();
+    assert_eq!(p["matmul_ran"], if amx { "bf16-amx" } else { "f32" });
+    let features: Vec<&str> = p["cpu_features"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(features.contains(&"avx2"), std::arch::is_x86_feature_detected!("avx2"), "{features:?}");
+    assert_eq!(features.contains(&"amx-bf16"), amx);
+    if std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|c| c.contains("model name")) {
+        assert!(p["cpu_model"].as_str().is_some_and(|m| !m.is_empty()));
+    }
+    assert_eq!(p["env_backend"], "gpu");
+    assert!(p["adapter"].as_str().is_some_and(|a| !a.is_empty()), "the wgpu adapter: {}", p["adapter"]);
+    assert_eq!(p["learner_device"], "cpu");
+    let cmd: Vec<&str> = p["command_line"].as_array().unwrap().iter().map(|a| a.as_str().unwrap()).collect();
+    assert!(cmd.len() > 3 && cmd[0].ends_with("cspr") && cmd[1] == "train" && cmd.contains(&"train.total_env_steps=4800"), "{cmd:?}");
+    let (started, ended) = (p["started_utc"].as_str().unwrap(), p["ended_utc"].as_str().unwrap());
+    for t in [started, ended] {
+        assert!(t.len() == 20 && t.ends_with('Z') && &t[4..5] == "-" && &t[10..11] == "T", "RFC 3339 UTC: {t}");
+    }
+    assert!(started <= ended);
+    assert_eq!((p["planned_env_steps"].as_u64(), p["done_env_steps"].as_u64(), p["stopped_by"].as_str()), (Some(4800), Some(4800), Some("steps")));
+
+    // One row per pair of the final evaluation, which aggregate to eval.json.
+    let mut r = csv::Reader::from_path(dirs[0].join("eval_episodes.csv")).unwrap();
+    let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    let col = |k: &str| header.iter().position(|h| h == k).unwrap();
+    let rows: Vec<csv::StringRecord> = r.records().map(|x| x.unwrap()).collect();
+    assert_eq!(rows.len(), 12);
+    let mean = |k: &str| rows.iter().map(|x| x[col(k)].parse::<f64>().unwrap()).sum::<f64>() / 12.0;
+    for k in ["mean_error", "final_error"] {
+        let want = e["all"][k].as_f64().unwrap();
+        assert!((mean(k) - want).abs() <= 1e-12 * want, "{k}: rows {} vs eval.json {want}", mean(k));
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A run that the wall-clock cap cuts short says so: at the end of its printout, in eval.json
+/// and in run.json.
+#[test]
+fn a_run_cut_short_by_the_wall_cap_says_so() {
+    let root = tmpdir("capped");
+    let dir = root.join("run");
+    let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["train.total_env_steps=100000000", "train.max_wall_s=0.5", "train.checkpoint_interval=0"]).collect();
+    let out = train_cmd(&dir, &sets).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let last = err.trim_end().lines().last().unwrap();
+    assert!(last.starts_with("STOPPED EARLY by train.max_wall_s") && last.contains("of 100000000 planned env steps"), "{err}");
+    let e = read_json(&dir.join("eval.json"));
+    let done = e["done_env_steps"].as_u64().unwrap();
+    assert!(done > 0 && done < 100_000_000, "{done}");
+    assert_eq!((e["planned_env_steps"].as_u64(), e["stopped_by"].as_str()), (Some(100_000_000), Some("max_wall_s")));
+    let p = &read_json(&dir.join("run.json"))["provenance"];
+    assert_eq!((p["done_env_steps"].as_u64(), p["stopped_by"].as_str()), (Some(done), Some("max_wall_s")));
+    assert_eq!(p["threads"].as_u64(), Some(std::thread::available_parallelism().map(|n| n.get().min(2)).unwrap_or(1) as u64));
+    let ran = if cspr::sac::kernels::amx::amx_available() { "bf16-amx" } else { "f32" };
+    assert_eq!((p["env_backend"].as_str(), p["adapter"].as_str(), p["matmul_requested"].as_str(), p["matmul_ran"].as_str()), (Some("cpu"), None, Some("bf16"), Some(ran)));
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -30,7 +30,8 @@ pub(super) struct Args {
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
-    /// Write eval.json and eval_steps.csv (mean error at every step) into this directory.
+    /// Write eval.json, eval_steps.csv (mean error at every step) and eval_episodes.csv (one row
+    /// per start/target pair) into this directory.
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -61,7 +62,7 @@ pub(super) fn run(a: Args) -> Result<()> {
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         crate::io::write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
-        eval::write_per_step_csv(&report, &dir.join("eval_steps.csv"))?;
+        eval::write_eval_tables(&report, dir)?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&report)?);

@@ -1,5 +1,6 @@
 //! The `cspr` command line: one thin file per subcommand over the library.
 mod bench;
+mod config;
 mod eval;
 mod info;
 mod plot;
@@ -35,6 +36,8 @@ enum Cmd {
     Plot(plot::Args),
     /// Figures and a summary of many runs (seed sweeps, the paper's experiments).
     Report(report::Args),
+    /// The resolved config as TOML: `cspr config --print [--config F] [--set k=v ...]`.
+    Config(config::Args),
     /// Search the PD controller's gains on the selection set; report the best on the evaluation set.
     TunePd(tune_pd::Args),
     /// Benchmarks.
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Plot(a) => plot::run(a),
         Cmd::TunePd(a) => tune_pd::run(a),
         Cmd::Report(a) => report::run(a),
+        Cmd::Config(a) => config::run(a),
         Cmd::Bench { what } => bench::run(what),
     }
 }

@@ -2,10 +2,10 @@
 //! `--resume` of one or more run directories.
 use super::ConfigArgs;
 use crate::config::ConfigError;
-use crate::trainer::{AnyTrainer, Progress, RunSummary};
-use anyhow::{bail, Context, Result};
+use crate::trainer::schedule::{self, log_path, Task};
+use crate::trainer::{refuse_existing_run, AnyTrainer, Progress, RunSummary};
+use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 
 #[derive(clap::Args)]
 pub(super) struct Args {
@@ -59,7 +59,7 @@ pub(super) fn run(a: Args) -> Result<()> {
                     if let Some(t) = threads {
                         args.extend(["--threads".into(), t.to_string()]);
                     }
-                    (args, log_path(d))
+                    Task { args, log: log_path(d) }
                 })
                 .collect();
             return run_side_by_side(tasks, jobs);
@@ -95,10 +95,7 @@ pub(super) fn run(a: Args) -> Result<()> {
     }
     // Refuse before starting anything if a run directory is taken.
     for &s in &a.seeds {
-        let dir = base.join(format!("seed-{s}"));
-        if dir.join("config.toml").exists() {
-            bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
-        }
+        refuse_existing_run(&base.join(format!("seed-{s}")))?;
     }
     std::fs::create_dir_all(&base).with_context(|| format!("cannot create {}", base.display()))?;
     let tasks = a
@@ -120,7 +117,7 @@ pub(super) fn run(a: Args) -> Result<()> {
                 args.extend(["--threads".into(), t.to_string()]);
             }
             args.extend(["--seed".into(), s.to_string(), "--out".into(), dir.display().to_string()]);
-            (args, log_path(&dir))
+            Task { args, log: log_path(&dir) }
         })
         .collect();
     run_side_by_side(tasks, jobs)
@@ -135,60 +132,14 @@ fn train_one(cfg: &crate::config::Config, name: &str, seed: u64, dir: &Path) -> 
     Ok(())
 }
 
-/// `DIR.log` beside a run directory.
-fn log_path(dir: &Path) -> PathBuf {
-    let mut s = dir.as_os_str().to_owned();
-    s.push(".log");
-    PathBuf::from(s)
-}
-
-/// Runs `cspr <args>` for every task, at most `jobs` at a time, each process's output in its log
-/// file; waits for all, and fails (after all have ended) if any did.
-fn run_side_by_side(tasks: Vec<(Vec<String>, PathBuf)>, jobs: usize) -> Result<()> {
+/// `cspr <task>` for every task (`trainer::schedule`), at most `jobs` at a time, told on stderr.
+fn run_side_by_side(tasks: Vec<Task>, jobs: usize) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the cspr executable to start the runs")?;
-    let mut pending = tasks.into_iter();
-    let mut running: Vec<(Child, String)> = Vec::new();
-    let mut failed = Vec::new();
-    loop {
-        while running.len() < jobs {
-            let Some((args, log)) = pending.next() else { break };
-            let file = std::fs::File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
-            let err = file.try_clone()?;
-            let what = format!("`cspr {}` (log: {})", args.join(" "), log.display());
-            let child = Command::new(&exe)
-                .args(&args)
-                .stdout(Stdio::from(file))
-                .stderr(Stdio::from(err))
-                .spawn()
-                .with_context(|| format!("cannot start {what}"))?;
-            eprintln!("started {what}");
-            running.push((child, what));
-        }
-        if running.is_empty() {
-            break;
-        }
-        let mut i = 0;
-        let mut any = false;
-        while i < running.len() {
-            if let Some(status) = running[i].0.try_wait()? {
-                let (_, what) = running.swap_remove(i);
-                eprintln!("{} {what}", if status.success() { "finished" } else { "FAILED" });
-                if !status.success() {
-                    failed.push(what);
-                }
-                any = true;
-            } else {
-                i += 1;
-            }
-        }
-        if !any {
-            std::thread::sleep(std::time::Duration::from_millis(200));
-        }
-    }
-    if !failed.is_empty() {
-        bail!("{} run(s) failed: {}", failed.len(), failed.join("; "));
-    }
-    Ok(())
+    schedule::run_tasks(&exe, tasks, jobs, |e| match e {
+        schedule::Event::Started(what) => eprintln!("started {what}"),
+        schedule::Event::Finished(what) => eprintln!("finished {what}"),
+        schedule::Event::Failed(what) => eprintln!("FAILED {what}"),
+    })
 }
 
 /// `base`, or `base-2`, `base-3`, ... : the first that does not exist.
@@ -199,7 +150,8 @@ fn fresh_dir(base: PathBuf) -> PathBuf {
     (2..).map(|k| PathBuf::from(format!("{}-{k}", base.display()))).find(|p| !p.exists()).unwrap_or(base)
 }
 
-/// The progress bar (hidden when stderr is not a terminal: then one line per log row).
+/// The progress bar (hidden when stderr is not a terminal: then one line per log row). The
+/// trainer's message leads with the time left (`ETA m:ss`, from the pace of the last log rows).
 #[derive(Default)]
 struct Bar(Option<indicatif::ProgressBar>);
 
@@ -207,7 +159,7 @@ impl Progress for Bar {
     fn start(&mut self, total: u64, done: u64) {
         let bar = indicatif::ProgressBar::new(total);
         bar.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps {per_sec} ETA {eta} {msg}")
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps {per_sec} {msg}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
                 .progress_chars("=> "),
         );
@@ -259,4 +211,15 @@ fn print_summary(s: &RunSummary) {
         e.holdable.success_rate * 100.0,
         e.unholdable_count
     );
+    // Last, so a run cut short cannot be missed.
+    match s.stopped_by {
+        crate::trainer::StoppedBy::Steps => eprintln!("ended on its step budget: {} of {} planned env steps", s.env_steps, s.planned_env_steps),
+        by => eprintln!(
+            "STOPPED EARLY by {}: {} of {} planned env steps ({:.0}%); the policy had less training than planned",
+            by.field(),
+            s.env_steps,
+            s.planned_env_steps,
+            100.0 * s.env_steps as f64 / s.planned_env_steps.max(1) as f64
+        ),
+    }
 }

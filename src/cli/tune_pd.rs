@@ -63,7 +63,7 @@ pub(super) fn run(a: Args) -> Result<()> {
     };
     let backend = Backend::from(a.backend);
     let threads = a.threads.unwrap_or_else(crate::device::cores);
-    let select = EvalSet::from_config(&cfg, a.episodes, cfg.eval.seed.wrapping_add(1));
+    let select = EvalSet::from_config(&cfg, a.episodes, crate::eval::selection_seed(&cfg));
     let evalset = EvalSet::from_config(&cfg, a.eval_episodes, cfg.eval.seed);
     let baseline = tune::evaluate_pd(&cfg, &cfg.control, &select, backend)?;
     let points = tune::sweep(&cfg, &grid, &select, backend, threads, &baseline)?;
@@ -71,7 +71,7 @@ pub(super) fn run(a: Args) -> Result<()> {
         "{} grid points on the selection set ({} pairs, seed {}); kept: holdable success >= {:.1} % (the default gains') and holdable final error < {:.2} mm",
         points.len(),
         select.len(),
-        cfg.eval.seed.wrapping_add(1),
+        crate::eval::selection_seed(&cfg),
         baseline.holdable.success_rate * 100.0,
         cfg.eval.success_threshold / 10.0 * 1e3
     );

@@ -84,12 +84,83 @@ pub struct RunResult {
     pub tail_final_error: f64,
     /// Statistics of the training-reward curve (None: no rows).
     pub curve: Option<CurveStats>,
+    /// What made the run (its run.json); every field None for a run written before provenance.
+    pub provenance: RunProvenance,
     /// Training reward per log row: (env steps, mean reward per step).
     #[serde(skip)]
     pub reward: Vec<(f64, f64)>,
     /// The final evaluation's mean error at every step: (time s, m).
     #[serde(skip)]
     pub error: Vec<(f64, f64)>,
+}
+
+/// The provenance columns of a run as the summary shows them, from its run.json: the process
+/// that created it (`provenance`), what ended it from the last record (a resume's, if any).
+/// Fields a record lacks or holds as null (a backfilled run) are None.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct RunProvenance {
+    pub source: Option<String>,
+    pub cspr_version: Option<String>,
+    pub git_commit: Option<String>,
+    pub git_dirty: Option<bool>,
+    pub cpu_model: Option<String>,
+    pub matmul_requested: Option<String>,
+    pub matmul_ran: Option<String>,
+    pub threads: Option<u64>,
+    pub env_backend: Option<String>,
+    pub adapter: Option<String>,
+    pub learner_device: Option<String>,
+    pub started_utc: Option<String>,
+    pub ended_utc: Option<String>,
+    pub stopped_by: Option<String>,
+    /// Processes that continued the run (`resumes`).
+    pub resumes: usize,
+}
+
+impl RunProvenance {
+    /// From run.json's object (`Null`: no run.json).
+    pub fn from_run_json(run: &serde_json::Value) -> Self {
+        let p = &run["provenance"];
+        let resumes = run["resumes"].as_array().map(|r| r.as_slice()).unwrap_or(&[]);
+        let last = resumes.last().unwrap_or(p);
+        let text = |v: &serde_json::Value| v.as_str().map(String::from);
+        Self {
+            source: text(&p["source"]),
+            cspr_version: text(&p["cspr_version"]),
+            git_commit: text(&p["git_commit"]),
+            git_dirty: p["git_dirty"].as_bool(),
+            cpu_model: text(&p["cpu_model"]),
+            matmul_requested: text(&p["matmul_requested"]),
+            matmul_ran: text(&p["matmul_ran"]),
+            threads: p["threads"].as_u64(),
+            env_backend: text(&p["env_backend"]),
+            adapter: text(&p["adapter"]),
+            learner_device: text(&p["learner_device"]),
+            started_utc: text(&p["started_utc"]),
+            ended_utc: text(&last["ended_utc"]),
+            stopped_by: text(&last["stopped_by"]),
+            resumes: resumes.len(),
+        }
+    }
+
+    /// "0.1.0 (1a2b3c4d)", "0.1.0 (1a2b3c4d, dirty)", "-" when nothing is known.
+    fn version_cell(&self) -> String {
+        let commit = self.git_commit.as_deref().map(|c| {
+            let short: String = c.chars().take(10).collect();
+            if self.git_dirty == Some(true) { format!("{short}, dirty") } else { short }
+        });
+        let cell = match (&self.cspr_version, commit) {
+            (Some(v), Some(c)) => format!("{v} ({c})"),
+            (Some(v), None) => v.clone(),
+            (None, Some(c)) => c,
+            (None, None) => "-".into(),
+        };
+        // Facts gathered after the run, not by it: say so.
+        match &self.source {
+            Some(src) if src.starts_with("backfilled") && cell != "-" => format!("{cell} [backfilled]"),
+            _ => cell,
+        }
+    }
 }
 
 /// Every run directory under `roots` (a root may itself be one), sorted.
@@ -120,6 +191,11 @@ pub fn find_runs(roots: &[PathBuf]) -> Vec<PathBuf> {
 /// statistics under `curves`.
 pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
     let curves = crate::plot::load_run(dir)?;
+    let run_json_path = dir.join("run.json");
+    let run_json: serde_json::Value = match std::fs::read_to_string(&run_json_path) {
+        Ok(t) => serde_json::from_str(&t).with_context(|| format!("malformed {}", run_json_path.display()))?,
+        Err(_) => serde_json::Value::Null,
+    };
     let eval_path = dir.join("eval.json");
     let text = std::fs::read_to_string(&eval_path).with_context(|| format!("{}: no final evaluation", eval_path.display()))?;
     let e: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("malformed {}", eval_path.display()))?;
@@ -150,6 +226,7 @@ pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
         holdable_success: num(&e["holdable"]["success_rate"], "holdable.success_rate")?,
         tail_final_error: tail_mean(&evals, curves_spec.tail_steps),
         curve: curve_stats(&curves.reward, curves_spec),
+        provenance: RunProvenance::from_run_json(&run_json),
         reward: curves.reward,
         error: curves.eval_error,
     })
@@ -378,6 +455,39 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
         ));
     }
     s.push_str(&curve_markdown(groups, runs, curves));
+    s.push_str(&provenance_markdown(runs));
+    s
+}
+
+/// Which binary, machine and settings made each run (run.json); "-" where it is not recorded.
+fn provenance_markdown(runs: &[RunResult]) -> String {
+    let cell = |v: &Option<String>| v.as_deref().filter(|s| !s.is_empty()).map(|s| s.replace('|', "/")).unwrap_or_else(|| "-".into());
+    let mut s = String::from(
+        "\nProvenance (run.json; the process that created each run, how the last one ended):\n\n         | run | group | seed | cspr (commit) | cpu | matmul asked / ran | threads | adapter | backend | learner | started (UTC) | stopped by | resumes |\n         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in runs {
+        let p = &r.provenance;
+        let matmul = match (&p.matmul_requested, &p.matmul_ran) {
+            (None, None) => "-".to_string(),
+            (a, b) => format!("{} / {}", cell(a), cell(b)),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.dir.display(),
+            r.group,
+            r.seed.map(|x| x.to_string()).unwrap_or_else(|| "-".into()),
+            p.version_cell(),
+            cell(&p.cpu_model),
+            matmul,
+            p.threads.map(|t| t.to_string()).unwrap_or_else(|| "-".into()),
+            cell(&p.adapter),
+            cell(&p.env_backend),
+            cell(&p.learner_device),
+            cell(&p.started_utc),
+            cell(&p.stopped_by),
+            p.resumes
+        ));
+    }
     s
 }
 

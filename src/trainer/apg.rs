@@ -7,7 +7,8 @@
 //! `train.seed`, environment i, episode k: a resumed run draws the same pairs without any
 //! generator state.
 use super::state::TrainerState;
-use super::run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, run_loop, save_run_checkpoint, start_run_dir};
+use super::provenance::RunRecord;
+use super::run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, resume_record, run_loop, save_run_checkpoint, start_run_dir};
 use super::run_loop::{Evaluation, LoopParts, TrainLoop};
 use super::{lr_scale, Progress, RunSummary};
 use crate::apg::ApgLearner;
@@ -35,6 +36,8 @@ pub struct ApgTrainer {
     pool: rayon::ThreadPool,
     st: TrainerState,
     metrics: Option<MetricsLog>,
+    /// run.json: this process's provenance.
+    record: Option<RunRecord>,
     /// Mean reward (the objective) and gradient norm of the last rollout, for the metrics log.
     last_objective: Option<(f64, f64)>,
 }
@@ -53,7 +56,8 @@ impl ApgTrainer {
         let device = crate::device::open(cfg.train.device)?;
         let learner = ApgLearner::new(&cfg.sac, &cfg.apg, &device, cfg.train.seed)?;
         let mut t = Self::assemble(cfg.clone(), dir, device, learner, TrainerState::fresh(cfg))?;
-        t.metrics = Some(start_run_dir(cfg, dir, group)?);
+        let (log, record) = start_run_dir(cfg, dir, group, &t.device)?;
+        (t.metrics, t.record) = (Some(log), Some(record));
         Ok(t)
     }
 
@@ -67,6 +71,7 @@ impl ApgTrainer {
             Self::assemble(cfg.clone(), dir, device.clone(), learner, st)
         };
         let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;
+        t.record = Some(resume_record(&t.cfg, dir, &t.device, t.st.env_steps)?);
         t.metrics = Some(log);
         Ok(t)
     }
@@ -82,6 +87,7 @@ impl ApgTrainer {
             learner,
             st,
             metrics: None,
+            record: None,
             last_objective: None,
         })
     }
@@ -93,6 +99,9 @@ impl ApgTrainer {
     /// Spread the rollouts' physics over `threads` threads from now on.
     pub fn set_threads(&mut self, threads: usize) -> Result<()> {
         self.cfg.train.threads = threads;
+        if let Some(r) = &mut self.record {
+            r.current.threads = super::effective_threads(threads);
+        }
         self.pool = thread_pool(threads)?;
         Ok(())
     }
@@ -105,7 +114,7 @@ impl ApgTrainer {
 
 impl TrainLoop for ApgTrainer {
     fn parts(&mut self) -> LoopParts<'_> {
-        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st, record: &mut self.record }
     }
     /// One iteration: fresh pairs (and tail pairs), one rollout, one Adam step.
     fn iterate(&mut self) -> Result<()> {

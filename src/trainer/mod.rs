@@ -8,12 +8,15 @@
 //! leaves no trace.
 pub mod apg;
 pub mod checkpoint;
+pub mod provenance;
 mod run_loop;
+pub mod schedule;
 mod state;
 
-use run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, run_loop, save_run_checkpoint, start_run_dir};
+use run_loop::{interval_row, load_trainer_state, resume_newest, resume_record, run_loop, save_run_checkpoint, start_run_dir};
 use run_loop::{Evaluation, LoopParts, TrainLoop};
 
+pub use run_loop::{refuse_existing_run, StoppedBy};
 pub use state::StageTimes;
 
 use crate::config::{Algorithm, Config};
@@ -67,14 +70,20 @@ fn train_env_config(cfg: &Config) -> Config {
 /// The learner's threads for `train.threads` (0: every core; more than the cores: clamped, with
 /// a note on stderr).
 pub fn learner_threads(configured: usize) -> usize {
+    let threads = effective_threads(configured);
+    if configured > threads {
+        eprintln!("note: train.threads = {configured} but this process may use {threads} cores: using {threads}");
+    }
+    threads
+}
+
+/// The threads `train.threads = configured` gives here: every core for 0, at most the cores.
+pub fn effective_threads(configured: usize) -> usize {
     let cores = crate::device::cores();
-    match configured {
-        0 => cores,
-        t if t > cores => {
-            eprintln!("note: train.threads = {t} but this process may use {cores} cores: using {cores}");
-            cores
-        }
-        t => t,
+    if configured == 0 {
+        cores
+    } else {
+        configured.min(cores)
     }
 }
 
@@ -99,12 +108,17 @@ pub struct Trainer {
     /// Transitions held back for n-step returns (`sac.n_step`).
     nstep: NStepWindow,
     metrics: Option<MetricsLog>,
+    /// run.json: this process's provenance.
+    record: Option<provenance::RunRecord>,
 }
 
 /// The result of a finished run.
 pub struct RunSummary {
     pub dir: PathBuf,
     pub env_steps: u64,
+    /// `train.total_env_steps`; `stopped_by` says whether the run got there.
+    pub planned_env_steps: u64,
+    pub stopped_by: StoppedBy,
     pub updates: u64,
     pub wall_s: f64,
     pub eval: EvalReport,
@@ -118,7 +132,8 @@ impl Trainer {
     pub fn create(cfg: &Config, dir: &Path, group: &str) -> Result<Self> {
         refuse_existing_run(dir)?;
         let mut t = Self::assemble(cfg.clone(), dir, RunState::Fresh)?;
-        t.metrics = Some(start_run_dir(cfg, dir, group)?);
+        let (log, record) = start_run_dir(cfg, dir, group, &t.device)?;
+        (t.metrics, t.record) = (Some(log), Some(record));
         Ok(t)
     }
 
@@ -127,6 +142,7 @@ impl Trainer {
     pub fn resume(cfg: Config, dir: &Path) -> Result<Self> {
         let load = |ckpt: &Path| Self::assemble(cfg.clone(), dir, RunState::Checkpoint(ckpt.to_path_buf()));
         let (mut t, log) = resume_newest(dir, load, |t| t.st.env_steps)?;
+        t.record = Some(resume_record(&t.cfg, dir, &t.device, t.st.env_steps)?);
         t.metrics = Some(log);
         Ok(t)
     }
@@ -178,6 +194,7 @@ impl Trainer {
             ep_returns,
             st,
             metrics: None,
+            record: None,
         })
     }
 
@@ -193,6 +210,9 @@ impl Trainer {
     /// machine; the result then differs from an uninterrupted run in the order of the sums).
     pub fn set_threads(&mut self, threads: usize) -> Result<()> {
         self.cfg.train.threads = threads;
+        if let Some(r) = &mut self.record {
+            r.current.threads = effective_threads(threads);
+        }
         self.learner.set_threads(learner_threads(threads))
     }
 
@@ -204,7 +224,7 @@ impl Trainer {
 
 impl TrainLoop for Trainer {
     fn parts(&mut self) -> LoopParts<'_> {
-        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st }
+        LoopParts { cfg: &self.cfg, dir: &self.dir, device: &self.device, evals: &mut self.evals, st: &mut self.st, record: &mut self.record }
     }
     /// One iteration: N actions, one batched step, N transitions, G updates.
     fn iterate(&mut self) -> Result<()> {

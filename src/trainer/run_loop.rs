@@ -2,6 +2,7 @@
 //! selection of the best policy, the metrics log, checkpoints, and the final export and
 //! evaluation. SAC's `Trainer` and APG's `ApgTrainer` supply only what one iteration does and what
 //! their checkpoints hold.
+use super::provenance::{Provenance, RunRecord};
 use super::state::{StageTimes, TrainerState};
 use super::{checkpoint, Progress, RunSummary, BEST_POLICY, KEEP_CHECKPOINTS};
 use crate::config::Config;
@@ -28,7 +29,7 @@ impl Evaluation {
         let eval_set = EvalSet::from_config(cfg, cfg.eval.episodes, cfg.eval.seed);
         let eval_env = env::make_env(cfg, cfg.eval_backend(), eval_set.len())?;
         let select = if cfg.train.select_best {
-            let set = EvalSet::from_config(cfg, cfg.eval.select_episodes, cfg.eval.seed.wrapping_add(1));
+            let set = EvalSet::from_config(cfg, cfg.eval.select_episodes, eval::selection_seed(cfg));
             let env = env::make_env(cfg, cfg.eval_backend(), set.len())?;
             Some((set, env))
         } else {
@@ -77,6 +78,8 @@ pub(crate) struct LoopParts<'a> {
     pub(crate) device: &'a Device,
     pub(crate) evals: &'a mut Evaluation,
     pub(crate) st: &'a mut TrainerState,
+    /// run.json (None only for a trainer that was never created or resumed).
+    pub(crate) record: &'a mut Option<RunRecord>,
 }
 
 /// A trainer as the training loop drives it: SAC's [`super::Trainer`] and APG's [`super::apg::ApgTrainer`]
@@ -121,9 +124,11 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
         (p.cfg.clone(), p.dir.to_path_buf(), p.device.clone())
     };
     let tc = &cfg.train;
+    save_record(t, None)?;
     progress.start(tc.total_env_steps, t.parts().st.env_steps);
     let start = Instant::now();
     let wall0 = t.parts().st.wall_s;
+    let mut eta = Eta::default();
     loop {
         {
             let st = t.parts().st;
@@ -145,15 +150,16 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
                 // Logged now, so metrics.csv shows the evaluation that ended the run.
                 t.parts().st.stopped_early = true;
                 let row = t.log_row()?;
-                progress.update(env_steps, &progress_message(&row));
+                progress.update(env_steps, &progress_message(&row, None));
             }
         }
         if due(&mut t.parts().st.next_log, tc.log_interval, env_steps) {
             let row = t.log_row()?;
-            progress.update(env_steps, &progress_message(&row));
+            progress.update(env_steps, &progress_message(&row, eta.seconds_left(&row, tc)));
         }
         if due(&mut t.parts().st.next_checkpoint, tc.checkpoint_interval, env_steps) {
             t.checkpoint()?;
+            save_record(t, None)?;
         }
         let st = t.parts().st;
         if (tc.max_wall_s > 0.0 && st.wall_s >= tc.max_wall_s) || st.stopped_early {
@@ -182,8 +188,11 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
     let updates = t.updates();
     let st = t.parts().st;
     let policy_env_steps = if tc.select_best { st.best.map(|b| b.1) } else { None };
-    write_eval_outputs(&dir, &report, st, updates, policy_env_steps)?;
+    let stopped_by = StoppedBy::of(st, tc);
+    write_eval_outputs(&dir, &report, st, updates, policy_env_steps, tc.total_env_steps, stopped_by)?;
     t.checkpoint()?;
+    let done = t.parts().st.env_steps;
+    save_record(t, Some((done, stopped_by)))?;
     progress.finish(&format!(
         "eval: final error {:.2} mm, success {:.0}%, mean error {:.2} mm",
         report.all.final_error * 1e3,
@@ -191,7 +200,90 @@ pub(crate) fn run_loop(t: &mut dyn TrainLoop, progress: &mut dyn Progress) -> Re
         report.all.mean_error * 1e3
     ));
     let st = t.parts().st;
-    Ok(RunSummary { dir, env_steps: st.env_steps, updates, wall_s: st.wall_s, eval: report, times: st.times.clone() })
+    Ok(RunSummary {
+        dir,
+        env_steps: st.env_steps,
+        planned_env_steps: tc.total_env_steps,
+        stopped_by,
+        updates,
+        wall_s: st.wall_s,
+        eval: report,
+        times: st.times.clone(),
+    })
+}
+
+/// What ended a run's training: its step budget, or a cap that cut it short.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StoppedBy {
+    /// `train.total_env_steps` reached: the run did all it planned.
+    Steps,
+    /// `train.max_wall_s` reached first.
+    MaxWallS,
+    /// An evaluation met `train.stop_final_error` (and `train.stop_success`).
+    StopFinalError,
+}
+
+impl StoppedBy {
+    /// Why the loop of a finished run ended, from its counters (the loop's own conditions).
+    fn of(st: &TrainerState, tc: &crate::config::TrainConfig) -> Self {
+        if st.stopped_early {
+            Self::StopFinalError
+        } else if st.env_steps >= tc.total_env_steps {
+            Self::Steps
+        } else {
+            Self::MaxWallS
+        }
+    }
+
+    /// The config field behind it, as the run's printout names it.
+    pub fn field(self) -> &'static str {
+        match self {
+            Self::Steps => "train.total_env_steps",
+            Self::MaxWallS => "train.max_wall_s",
+            Self::StopFinalError => "train.stop_final_error",
+        }
+    }
+}
+
+/// The time a run has left, from the pace of its last few log intervals (evaluations included,
+/// so the estimate holds the mix of work the rest of the run will do), and the wall cap if one
+/// is set and nearer.
+#[derive(Default)]
+struct Eta {
+    /// (wall s, env steps) at the last log rows, oldest first.
+    window: std::collections::VecDeque<(f64, u64)>,
+}
+
+impl Eta {
+    /// Log rows the pace is measured over (fast.toml: one evaluation every four rows).
+    const ROWS: usize = 4;
+
+    fn seconds_left(&mut self, row: &MetricsRow, tc: &crate::config::TrainConfig) -> Option<f64> {
+        self.window.push_back((row.wall_s, row.env_steps));
+        if self.window.len() > Self::ROWS + 1 {
+            self.window.pop_front();
+        }
+        let (&(w0, s0), &(w1, s1)) = (self.window.front()?, self.window.back()?);
+        if s1 <= s0 || w1 <= w0 {
+            return None;
+        }
+        let by_steps = tc.total_env_steps.saturating_sub(s1) as f64 * (w1 - w0) / (s1 - s0) as f64;
+        Some(if tc.max_wall_s > 0.0 { by_steps.min((tc.max_wall_s - w1).max(0.0)) } else { by_steps })
+    }
+}
+
+/// Rewrite run.json: at the start of a run (as it is), at a checkpoint (with the precision the
+/// matmuls ran in so far), at the end (`end`: the steps done and what ended the run).
+fn save_record(t: &mut dyn TrainLoop, end: Option<(u64, StoppedBy)>) -> Result<()> {
+    let p = t.parts();
+    let Some(r) = p.record.as_mut() else { return Ok(()) };
+    match end {
+        Some((steps, why)) => r.finish(steps, why),
+        None if p.st.env_steps > r.current.from_env_steps => r.observe_matmuls(),
+        None => {}
+    }
+    r.save(p.dir)
 }
 
 /// Whether a scheduled event at `next` is due at `env_steps`; if so `next` moves past it by
@@ -207,21 +299,28 @@ fn due(next: &mut u64, interval: u64, env_steps: u64) -> bool {
 }
 
 /// Refuse a directory that already holds a run.
-pub(crate) fn refuse_existing_run(dir: &Path) -> Result<()> {
+pub fn refuse_existing_run(dir: &Path) -> Result<()> {
     if dir.join("config.toml").exists() {
         anyhow::bail!("{} already holds a run (config.toml exists): use --resume or another --out", dir.display());
     }
     Ok(())
 }
 
-/// Write `config.toml` and `run.json` of a new (assembled) run in group `group`, and open its
-/// metrics log.
-pub(crate) fn start_run_dir(cfg: &Config, dir: &Path, group: &str) -> Result<MetricsLog> {
+/// Write `config.toml` and `run.json` of a new (assembled) run in group `group` (its learner on
+/// `device`), and open its metrics log.
+pub(crate) fn start_run_dir(cfg: &Config, dir: &Path, group: &str, device: &Device) -> Result<(MetricsLog, RunRecord)> {
+    let me = Provenance::of_process(cfg, device, super::effective_threads(cfg.train.threads), 0);
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
     write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-    let run_json = serde_json::json!({ "group": group, "seed": cfg.train.seed });
-    write_atomic(&dir.join("run.json"), run_json.to_string().as_bytes())?;
-    MetricsLog::open(&dir.join("metrics.csv"), Some(0))
+    let record = RunRecord::fresh(group, cfg.train.seed, me);
+    record.save(dir)?;
+    Ok((MetricsLog::open(&dir.join("metrics.csv"), Some(0))?, record))
+}
+
+/// The run.json of the run in `dir` continued by this process from `env_steps` (written when
+/// its run starts).
+pub(crate) fn resume_record(cfg: &Config, dir: &Path, device: &Device, env_steps: u64) -> Result<RunRecord> {
+    RunRecord::resumed(dir, Provenance::of_process(cfg, device, super::effective_threads(cfg.train.threads), env_steps))
 }
 
 /// The run in `dir` from its newest checkpoint that `load` assembles (a newer one that does not
@@ -333,8 +432,12 @@ pub(crate) fn interval_row(st: &mut TrainerState, updates: u64) -> MetricsRow {
     row
 }
 
-fn progress_message(row: &MetricsRow) -> String {
-    let mut m = format!("reward {:.3}", row.reward_mean);
+fn progress_message(row: &MetricsRow, eta_s: Option<f64>) -> String {
+    let mut m = match eta_s {
+        Some(s) => format!("ETA {} | ", clock(s)),
+        None => String::new(),
+    };
+    m.push_str(&format!("reward {:.3}", row.reward_mean));
     if let Some(e) = row.eval_final_error {
         m.push_str(&format!(" | eval final err {:.1} mm", e * 1e3));
     }
@@ -342,9 +445,28 @@ fn progress_message(row: &MetricsRow) -> String {
     m
 }
 
-/// `eval.json` and `eval_steps.csv` of a finished run; `policy_env_steps`: when the exported
-/// (selected) policy was taken, None for the last one.
-fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, updates: u64, policy_env_steps: Option<u64>) -> Result<()> {
+/// `s` seconds as m:ss (h:mm:ss from an hour on).
+fn clock(s: f64) -> String {
+    let s = s.round() as u64;
+    if s >= 3600 {
+        format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+    } else {
+        format!("{}:{:02}", s / 60, s % 60)
+    }
+}
+
+/// `eval.json`, `eval_steps.csv` and `eval_episodes.csv` of a finished run; `policy_env_steps`:
+/// when the exported (selected) policy was taken, None for the last one; `planned_env_steps` and
+/// `stopped_by`: whether the run did what it planned.
+fn write_eval_outputs(
+    dir: &Path,
+    report: &EvalReport,
+    st: &TrainerState,
+    updates: u64,
+    policy_env_steps: Option<u64>,
+    planned_env_steps: u64,
+    stopped_by: StoppedBy,
+) -> Result<()> {
     #[derive(Serialize)]
     struct Out<'a> {
         #[serde(flatten)]
@@ -355,8 +477,16 @@ fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, update
         times: &'a StageTimes,
         /// Env steps of the exported policy (the selected one under `train.select_best`).
         policy_env_steps: u64,
+        /// `train.total_env_steps`, the steps done (`env_steps`: whole batches, so possibly a
+        /// few more) and what ended the training: a run a cap cut short says so here.
+        planned_env_steps: u64,
+        done_env_steps: u64,
+        stopped_by: StoppedBy,
     }
     let out = Out {
+        planned_env_steps,
+        done_env_steps: st.env_steps,
+        stopped_by,
         policy_env_steps: policy_env_steps.unwrap_or(st.env_steps),
         report,
         env_steps: st.env_steps,
@@ -365,5 +495,5 @@ fn write_eval_outputs(dir: &Path, report: &EvalReport, st: &TrainerState, update
         times: &st.times,
     };
     write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&out)?.as_bytes())?;
-    eval::write_per_step_csv(report, &dir.join("eval_steps.csv"))
+    eval::write_eval_tables(report, dir)
 }

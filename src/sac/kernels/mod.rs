@@ -84,6 +84,9 @@ pub(crate) fn matmul(a: &Tensor, b: &Tensor, k: Kernels, p: MatmulPrecision) -> 
             anyhow::ensure!(last(lb.start_offset(), b_e, b_r, b_c, kk, n) < bv.len(), "matmul rhs view outside its storage");
         }
         let use_amx = p == MatmulPrecision::Bf16 && amx::amx_recommended(m, n, kk) && bf16_available();
+        if use_amx {
+            AMX_MATMULS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
         for e in 0..members {
             if m * n * kk == 0 {
                 continue;
@@ -211,6 +214,14 @@ thread_local! {
     /// Packing buffers of the AMX kernel, one set per thread (the learner's threads each have
     /// their own), reused across calls.
     static AMX_SCRATCH: RefCell<amx::AmxScratch> = RefCell::new(amx::AmxScratch::new());
+}
+
+/// Matmuls this process has run on the AMX tiles: what a run's provenance reports as the
+/// precision that actually ran (`run.json`'s `matmul_ran`), not what was asked for.
+static AMX_MATMULS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+pub fn amx_matmuls() -> u64 {
+    AMX_MATMULS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// Whether bf16 matmuls can run here (AMX, asked for once); a note on stderr the first time

@@ -463,7 +463,9 @@ fn summary_markdown(groups: &[GroupSummary], runs: &[RunResult], curves: &CurveS
 fn provenance_markdown(runs: &[RunResult]) -> String {
     let cell = |v: &Option<String>| v.as_deref().filter(|s| !s.is_empty()).map(|s| s.replace('|', "/")).unwrap_or_else(|| "-".into());
     let mut s = String::from(
-        "\nProvenance (run.json; the process that created each run, how the last one ended):\n\n         | run | group | seed | cspr (commit) | cpu | matmul asked / ran | threads | adapter | backend | learner | started (UTC) | stopped by | resumes |\n         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "\nProvenance (run.json; the process that created each run, how the last one ended):\n\n\
+         | run | group | seed | cspr (commit) | cpu | matmul asked / ran | threads | adapter | backend | learner | started (UTC) | stopped by | resumes |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in runs {
         let p = &r.provenance;

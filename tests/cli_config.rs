@@ -40,7 +40,7 @@ fn the_printed_config_parses_back_to_the_resolved_one() {
         let mut printed = Vec::new();
         keys(&toml::from_str(&text).unwrap(), "", &mut printed);
         let mut full = Vec::new();
-        keys(&toml::Table::try_from(&Config::default()).unwrap(), "", &mut full);
+        keys(&toml::Table::try_from(Config::default()).unwrap(), "", &mut full);
         let missing: Vec<_> = full.iter().filter(|k| !printed.contains(k)).collect();
         assert!(missing.is_empty(), "{args:?}: fields not printed: {missing:?}");
     }

@@ -378,14 +378,14 @@ pub fn write_per_step_csv(report: &EvalReport, path: &std::path::Path) -> Result
 }
 
 /// Write every episode's figures as CSV ([`EPISODES_CSV_HEADER`]), one row per start/target
-/// pair in set order; numbers in full precision (they parse back to their bits), booleans as
-/// true/false, an empty field where there is no value.
+/// pair in set order; numbers in full precision (the shortest text that parses back to the same
+/// bits, `1e-10` style when tiny), booleans as true/false, an empty field where there is no value.
 pub fn write_episodes_csv(report: &EvalReport, path: &std::path::Path) -> Result<()> {
     let opt = |v: Option<String>| v.unwrap_or_default();
     let mut text = format!("{EPISODES_CSV_HEADER}\n");
     for e in &report.episodes {
         text.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{:?},{:?},{:?},{:?},{},{:?},{:?},{},{},{:?},{:?},{:?},{:?},{},{}\n",
             e.episode,
             e.start[0],
             e.start[1],
@@ -395,7 +395,7 @@ pub fn write_episodes_csv(report: &EvalReport, path: &std::path::Path) -> Result
             e.mean_error,
             e.final_error,
             e.success,
-            opt(e.settle_time_s.map(|s| s.to_string())),
+            opt(e.settle_time_s.map(|s| format!("{s:?}"))),
             e.final_spread,
             e.peak_tension,
             e.at_limit_fraction,

@@ -497,3 +497,32 @@ fn write_eval_outputs(
     write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(&out)?.as_bytes())?;
     eval::write_eval_tables(report, dir)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(wall_s: f64, env_steps: u64) -> MetricsRow {
+        MetricsRow { wall_s, env_steps, ..Default::default() }
+    }
+
+    #[test]
+    fn the_eta_is_the_recent_pace_over_the_steps_left_and_the_wall_cap_if_nearer() {
+        let mut tc = Config::default().train;
+        tc.total_env_steps = 100_000;
+        tc.max_wall_s = 0.0;
+        let mut eta = Eta::default();
+        assert_eq!(eta.seconds_left(&row(10.0, 10_000), &tc), None, "no pace from one row");
+        assert_eq!(eta.seconds_left(&row(20.0, 20_000), &tc), Some(80.0));
+        // The pace is that of the last rows: a slower stretch counts in full once it is the window.
+        for k in 1..=Eta::ROWS as u64 {
+            eta.seconds_left(&row(20.0 + 4.0 * k as f64, 20_000 + 2_000 * k), &tc);
+        }
+        let left = eta.seconds_left(&row(40.0, 30_000), &tc).unwrap();
+        assert!((left - 140.0).abs() < 1e-9, "{left}");
+        tc.max_wall_s = 50.0;
+        assert_eq!(eta.seconds_left(&row(44.0, 32_000), &tc), Some(6.0), "the cap ends the run first");
+        assert_eq!(clock(59.6), "1:00");
+        assert_eq!(clock(3725.0), "1:02:05");
+    }
+}

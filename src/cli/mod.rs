@@ -26,7 +26,8 @@ pub struct Cli {
 enum Cmd {
     /// The adapters found, the one chosen and why, its limits.
     Info,
-    /// Train SAC; writes config.toml, metrics.csv, checkpoints, policy.safetensors, eval.json.
+    /// Train SAC; writes config.toml, run.json (what made the run), metrics.csv, checkpoints,
+    /// policy.safetensors, eval.json, eval_steps.csv, eval_episodes.csv.
     Train(train::Args),
     /// Evaluate a policy or a controller on the fixed, seeded evaluation set.
     Eval(eval::Args),

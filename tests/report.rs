@@ -203,6 +203,10 @@ fn the_summary_shows_each_runs_provenance_and_dashes_for_old_runs() {
     fake_run(&new, "fast", 0, 0.01, 4);
     fake_run(&old, "fast", 1, 0.02, 4);
     fake_run(&back, "fast", 2, 0.03, 4);
+    // The old run's eval.json says how it ended (eval.json had it before run.json did).
+    let mut e: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(old.join("eval.json")).unwrap()).unwrap();
+    e["stopped_by"] = "steps".into();
+    std::fs::write(old.join("eval.json"), e.to_string()).unwrap();
     let prov = serde_json::json!({
         "source": "recorded", "cspr_version": "0.1.0", "git_commit": "0123456789abcdef0123", "git_dirty": true,
         "cpu_model": "Test CPU | 9000", "cpu_features": ["avx2", "fma"], "matmul_requested": "bf16", "matmul_ran": "f32",
@@ -251,9 +255,11 @@ fn the_summary_shows_each_runs_provenance_and_dashes_for_old_runs() {
     assert_eq!(r[col("resumes")], "1");
     let r = row(&old);
     assert_eq!(r.len(), header.len());
-    for c in ["cspr (commit)", "cpu", "matmul asked / ran", "threads", "adapter", "backend", "started (UTC)", "stopped by"] {
+    for c in ["cspr (commit)", "cpu", "matmul asked / ran", "threads", "adapter", "backend", "started (UTC)"] {
         assert_eq!(r[col(c)], "-", "{c} of a run without provenance");
     }
+    assert_eq!(r[col("stopped by")], "steps", "from eval.json");
+    assert_eq!(row(&back)[col("stopped by")], "-", "known from neither file");
     let r = row(&back);
     assert_eq!(r[col("cspr (commit)")], "0.1.0 [backfilled]");
     assert_eq!((r[col("threads")].as_str(), r[col("cpu")].as_str()), ("-", "-"), "null facts show as -");

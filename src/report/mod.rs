@@ -226,7 +226,12 @@ pub fn read_run(dir: &Path, curves_spec: &CurveSpec) -> Result<RunResult> {
         holdable_success: num(&e["holdable"]["success_rate"], "holdable.success_rate")?,
         tail_final_error: tail_mean(&evals, curves_spec.tail_steps),
         curve: curve_stats(&curves.reward, curves_spec),
-        provenance: RunProvenance::from_run_json(&run_json),
+        provenance: {
+            let mut p = RunProvenance::from_run_json(&run_json);
+            // The same fact in eval.json, for a run whose run.json does not hold it.
+            p.stopped_by = p.stopped_by.or_else(|| e["stopped_by"].as_str().map(String::from));
+            p
+        },
         reward: curves.reward,
         error: curves.eval_error,
     })

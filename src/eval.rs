@@ -150,9 +150,6 @@ pub struct EvalReport {
     /// Mean error over episodes at every step (the paper's Fig. 5); not in the JSON.
     #[serde(skip)]
     pub per_step_mean_error: Vec<f64>,
-    /// Per episode final error (m), in set order; not in the JSON.
-    #[serde(skip)]
-    pub final_errors: Vec<f64>,
     /// Every episode's own figures, in set order (`eval_episodes.csv`); not in the JSON.
     #[serde(skip)]
     pub episodes: Vec<EpisodeResult>,
@@ -333,7 +330,6 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         holdable,
         unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
         per_step_mean_error: per_step,
-        final_errors,
         episodes,
     })
 }

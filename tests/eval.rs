@@ -52,7 +52,7 @@ fn a_terminated_episode_keeps_its_terminal_error_in_the_evaluation() {
             // The final error of each episode is its terminal error: the target's distance to
             // where the mass left (the wall at x = 1.5, or beyond x = 3 in the free box).
             let exit_x = if workspace == Workspace::Free { 3.0 } else { 1.5 };
-            for (i, &e) in r.final_errors.iter().enumerate() {
+            for (i, e) in r.episodes.iter().map(|ep| ep.final_error).enumerate() {
                 let t = set.targets[i];
                 let lower = ((exit_x - t[0]).powi(2)).sqrt();
                 assert!(e >= lower - 1e-3 && e < lower + 0.3, "{workspace:?} {backend:?} pair {i}: final error {e}, target {t:?}");
@@ -115,7 +115,7 @@ fn pairs_from_a_csv_file_evaluate_like_the_seeded_set() {
     let mut env = cspr::env::make_env(&cfg, Backend::Cpu, read.len()).unwrap();
     let b = evaluate(&cfg, env.as_mut(), &driver, &read).unwrap();
     assert_eq!(a.per_step_mean_error, b.per_step_mean_error);
-    assert_eq!(a.final_errors, b.final_errors);
+    assert_eq!(a.episodes, b.episodes);
 
     std::fs::write(&path, "start_x,start_y,target_x,target_y\n0.5,0,0.2,0.1\n0.5,zero,0.2,0.1\n").unwrap();
     let e = format!("{:#}", EvalSet::read_csv(&cfg, &path).unwrap_err());
@@ -205,7 +205,6 @@ fn episodes_that_leave_the_workspace_are_marked_with_their_step() {
         let k = ep.terminated_step.expect("the step it left at");
         assert!(k > 1 && k < cfg.task.episode_steps, "pair {i} left at step {k}");
         assert_eq!(row["terminated_step"], k.to_string());
-        assert_eq!(ep.final_error, r.final_errors[i]);
         // Free fall from rest: x - x0 = g t^2 / 2 reaches the box's edge at x = 3 at step k.
         let t = k as f64 * cfg.task.dt;
         let x0 = set.starts[i][0];

@@ -505,10 +505,10 @@ fn two_runs_of_the_default_give_the_same_bytes_and_record_their_provenance() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
-/// A run that the wall-clock cap cuts short says so: at the end of its printout, in eval.json
-/// and in run.json.
+/// A run that a cap cuts short (the wall clock, an evaluation target) says so: at the end of its
+/// printout, in eval.json and in run.json.
 #[test]
-fn a_run_cut_short_by_the_wall_cap_says_so() {
+fn a_run_cut_short_by_a_cap_says_so() {
     let root = tmpdir("capped");
     let dir = root.join("run");
     let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["train.total_env_steps=100000000", "train.max_wall_s=0.5", "train.checkpoint_interval=0"]).collect();
@@ -526,5 +526,16 @@ fn a_run_cut_short_by_the_wall_cap_says_so() {
     assert_eq!(p["threads"].as_u64(), Some(std::thread::available_parallelism().map(|n| n.get().min(2)).unwrap_or(1) as u64));
     let ran = if cspr::sac::kernels::amx::amx_available() { "bf16-amx" } else { "f32" };
     assert_eq!((p["env_backend"].as_str(), p["adapter"].as_str(), p["matmul_requested"].as_str(), p["matmul_ran"].as_str()), (Some("cpu"), None, Some("bf16"), Some(ran)));
+
+    // The evaluation target as the cap: any error meets 10 m, so the first evaluation (2000
+    // steps, RESUME_SETS) ends the run.
+    let dir = root.join("goal");
+    let sets: Vec<&str> = RESUME_SETS.iter().copied().chain(["train.stop_final_error=10", "train.checkpoint_interval=0"]).collect();
+    let out = train_cmd(&dir, &sets).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.trim_end().lines().last().unwrap().starts_with("STOPPED EARLY by train.stop_final_error: 2000 of 6000 planned env steps"), "{err}");
+    let e = read_json(&dir.join("eval.json"));
+    assert_eq!((e["done_env_steps"].as_u64(), e["stopped_by"].as_str()), (Some(2000), Some("stop_final_error")));
     let _ = std::fs::remove_dir_all(&root);
 }

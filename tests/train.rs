@@ -470,7 +470,7 @@ fn two_runs_of_the_default_give_the_same_bytes_and_record_their_provenance() {
     assert!(p["git_dirty"].is_boolean());
     assert_eq!(p["threads"], 1, "the threads asked for");
     assert_eq!(p["matmul_requested"], "bf16", "fast.toml asks for bf16");
-    let amx = cspr::sac::kernels::amx::amx_available();
+    let amx = cspr::nn::kernels::amx::amx_available();
     assert_eq!(p["matmul_ran"], if amx { "bf16-amx" } else { "f32" });
     let features: Vec<&str> = p["cpu_features"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
     #[cfg(target_arch = "x86_64")]
@@ -524,7 +524,7 @@ fn a_run_cut_short_by_a_cap_says_so() {
     let p = &read_json(&dir.join("run.json"))["provenance"];
     assert_eq!((p["done_env_steps"].as_u64(), p["stopped_by"].as_str()), (Some(done), Some("max_wall_s")));
     assert_eq!(p["threads"].as_u64(), Some(std::thread::available_parallelism().map(|n| n.get().min(2)).unwrap_or(1) as u64));
-    let ran = if cspr::sac::kernels::amx::amx_available() { "bf16-amx" } else { "f32" };
+    let ran = if cspr::nn::kernels::amx::amx_available() { "bf16-amx" } else { "f32" };
     assert_eq!((p["env_backend"].as_str(), p["adapter"].as_str(), p["matmul_requested"].as_str(), p["matmul_ran"].as_str()), (Some("cpu"), None, Some("bf16"), Some(ran)));
 
     // The evaluation target as the cap: any error meets 10 m, so the first evaluation (2000

@@ -74,11 +74,16 @@ pub enum MatmulRan {
 impl Provenance {
     /// This process, about to run `cfg` from `from_env_steps` on `device` with `threads`.
     pub fn of_process(cfg: &Config, device: &Device, threads: usize, from_env_steps: u64) -> Self {
-        let matmul_requested = cfg.sac.matmul;
-        // Before any matmul: what the kernels will take (`sac::kernels::matmul` runs AMX for the
+        // The learner's own section: APG's actor always multiplies in f32 (`rollout_gradient`
+        // refuses anything else), whatever `[sac]` says.
+        let (matmul_requested, generic_kernels) = match cfg.train.algorithm {
+            crate::config::Algorithm::Sac => (cfg.sac.matmul, cfg.sac.generic_kernels),
+            crate::config::Algorithm::Apg => (MatmulPrecision::F32, cfg.apg.generic_kernels),
+        };
+        // Before any matmul: what the kernels will take (`nn::kernels::matmul` runs AMX for the
         // fused CPU kernels when it is asked for and usable); observed from the first checkpoint on.
-        let fused = crate::sac::Kernels::for_device(device, cfg.sac.generic_kernels) == crate::sac::Kernels::CpuFused;
-        let amx = matmul_requested == MatmulPrecision::Bf16 && fused && crate::sac::kernels::amx::amx_available();
+        let fused = crate::nn::Kernels::for_device(device, generic_kernels) == crate::nn::Kernels::CpuFused;
+        let amx = matmul_requested == MatmulPrecision::Bf16 && fused && crate::nn::kernels::amx::amx_available();
         let adapter = match cfg.train.backend {
             crate::config::Backend::Gpu => crate::gpu::GpuContext::shared().ok().map(|c| c.adapter_name()),
             crate::config::Backend::Cpu => None,
@@ -125,7 +130,7 @@ impl RunRecord {
         let mut doc = Map::new();
         doc.insert("group".into(), group.into());
         doc.insert("seed".into(), seed.into());
-        Self { doc, resume_index: None, current, amx_before: crate::sac::kernels::amx_matmuls() }
+        Self { doc, resume_index: None, current, amx_before: crate::nn::kernels::amx_matmuls() }
     }
 
     /// The record of the run in `dir`, continued by this process (appended to `resumes`).
@@ -141,7 +146,7 @@ impl RunRecord {
         let list = resumes.as_array_mut().with_context(|| format!("{}: `resumes` is not a list", path.display()))?;
         list.push(Value::Null);
         let resume_index = Some(list.len() - 1);
-        Ok(Self { doc, resume_index, current, amx_before: crate::sac::kernels::amx_matmuls() })
+        Ok(Self { doc, resume_index, current, amx_before: crate::nn::kernels::amx_matmuls() })
     }
 
     /// The whole file as it is now.
@@ -170,7 +175,7 @@ impl RunRecord {
     /// `matmul_ran` from what the matmuls of this run have done so far (before a checkpoint's
     /// and the final write).
     pub fn observe_matmuls(&mut self) {
-        let amx = crate::sac::kernels::amx_matmuls() > self.amx_before;
+        let amx = crate::nn::kernels::amx_matmuls() > self.amx_before;
         self.current.matmul_ran = if amx { MatmulRan::Bf16Amx } else { MatmulRan::F32 };
     }
 
@@ -204,7 +209,7 @@ fn cpu_features() -> Vec<String> {
             ($($f:tt),*) => { $( if std::arch::is_x86_feature_detected!($f) { out.push($f); } )* };
         }
         detect!("sse4.2", "avx", "avx2", "fma", "f16c", "bmi2", "avx512f", "avx512bw", "avx512vl", "avx512bf16", "avx512vnni");
-        if crate::sac::kernels::amx::amx_available() {
+        if crate::nn::kernels::amx::amx_available() {
             out.push("amx-bf16");
         }
     }

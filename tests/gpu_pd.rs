@@ -109,21 +109,23 @@ fn cpu_backend_step_pd_is_the_control_rs_controller() {
 
 /// lavapipe (Mesa 22) inlines a uniform that alone decides a branch and recompiles the shader at
 /// every dispatch (2 ms each, measured): every kernel a step uses must cost about what a reset
-/// does (median of 30 calls at N = 64; a recompiling kernel is 20-40x slower).
+/// does (the fastest of 30 calls at N = 64; a recompiling kernel is 20-40x slower). The fastest,
+/// not the median: other work on the cores (the binary's other GPU tests, a build) only ever adds
+/// time to a call, while a recompile is paid by every call, so the minimum still shows it and a
+/// loaded machine does not fail the check.
 #[test]
 fn no_kernel_is_recompiled_per_dispatch() {
     let Some(ctx) = gpu_common::gpu_or_skip("gpu_pd per-dispatch cost") else { return };
-    let median = |f: &mut dyn FnMut()| {
+    let fastest = |f: &mut dyn FnMut()| {
         f();
-        let mut t: Vec<f64> = (0..30)
+        let t: Vec<f64> = (0..30)
             .map(|_| {
                 let t0 = std::time::Instant::now();
                 f();
                 t0.elapsed().as_secs_f64()
             })
             .collect();
-        t.sort_by(|a, b| a.total_cmp(b));
-        t[15]
+        t.into_iter().fold(f64::INFINITY, f64::min)
     };
     let n = 64;
     for (integrator, reference) in [(Integrator::Rk4, Reference::Quintic), (Integrator::Euler, Reference::Step)] {
@@ -132,24 +134,24 @@ fn no_kernel_is_recompiled_per_dispatch() {
         cfg.task.episode_steps = 3; // auto-resets in the loop
         cfg.control.reference = reference;
         let mut g = cspr::bench::env::bench_gpu_env(ctx.clone(), &cfg, n, GpuEnvOptions::default()).expect("gpu env");
-        let base = median(&mut || {
+        let base = fastest(&mut || {
             g.reset(1).expect("reset");
         });
         let a = vec![0.3f32; 2 * n];
         let mut costs = vec![];
         for record in [false, true] {
             g.set_record_tension(record);
-            costs.push(("actions", record, median(&mut || {
+            costs.push(("actions", record, fastest(&mut || {
                 g.step(Input::Actions(&a)).expect("step");
             })));
-            costs.push(("tensions", record, median(&mut || {
+            costs.push(("tensions", record, fastest(&mut || {
                 g.step(Input::Tensions(&a)).expect("step");
             })));
-            costs.push(("pd", record, median(&mut || {
+            costs.push(("pd", record, fastest(&mut || {
                 g.step_pd(&cfg.control).expect("step_pd");
             })));
         }
-        costs.push(("kernel only", false, median(&mut || cspr::bench::env::step_kernel_only(&mut g, 5, 5).expect("kernel"))));
+        costs.push(("kernel only", false, fastest(&mut || cspr::bench::env::step_kernel_only(&mut g, 5, 5).expect("kernel"))));
         for (what, record, t) in costs {
             assert!(
                 t < 8.0 * base + 5e-4,

@@ -182,12 +182,30 @@ pub struct EvalReport {
     /// the paper's robot, whose box least squares does not flag.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub infeasible_step_fraction: Option<f64>,
+    /// A path (`task.reference` != point): the tracking error after `eval.settle_time_s`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<TrackingMetrics>,
     /// Mean error over episodes at every step (the paper's Fig. 5); not in the JSON.
     #[serde(skip)]
     pub per_step_mean_error: Vec<f64>,
     /// Per episode final error (m), in set order; not in the JSON.
     #[serde(skip)]
     pub final_errors: Vec<f64>,
+}
+
+/// How well a path was tracked: the distance to the reference at each step's time, from
+/// `eval.settle_time_s` on (the approach onto the path left out).
+#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+pub struct TrackingMetrics {
+    pub settle_time_s: f64,
+    /// RMS over the episode's steps after the settle time, averaged over episodes (m).
+    pub rms_error: f64,
+    /// The largest episode's RMS (m).
+    pub rms_error_worst: f64,
+    /// The largest error at any step after the settle time, over all episodes (m).
+    pub max_error: f64,
+    /// Fraction of episodes whose RMS is under `eval.success_threshold`.
+    pub success_rate: f64,
 }
 
 /// Per-episode accumulators, streamed step by step.
@@ -206,6 +224,10 @@ struct EpisodeAcc {
     /// The error at the terminal state, once the episode has terminated (the env has reset
     /// since: its later steps are not this episode's).
     ended: Option<f64>,
+    /// Tracking: sum of squared errors, their count and the largest, after the settle time.
+    track_sq: f64,
+    track_steps: u64,
+    track_max: f64,
 }
 
 /// Run every pair of `set` for one full episode on `env` (which must hold `set.len()` envs).
@@ -247,6 +269,12 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
             }
             if e >= thr {
                 a.last_above = Some(k);
+            }
+            // Step k's error is at time (k + 1) dt.
+            if (k + 1) as f64 * prm.dt >= cfg.eval.settle_time_s {
+                a.track_sq += e * e;
+                a.track_steps += 1;
+                a.track_max = a.track_max.max(e);
             }
             if !live {
                 continue;
@@ -293,6 +321,16 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         s
     };
     let all = subset(&|_| true);
+    let tracking = (cfg.task.reference != crate::config::PathKind::Point).then(|| {
+        let rms: Vec<f64> = acc.iter().map(|a| (a.track_sq / a.track_steps.max(1) as f64).sqrt()).collect();
+        TrackingMetrics {
+            settle_time_s: cfg.eval.settle_time_s,
+            rms_error: rms.iter().sum::<f64>() / n as f64,
+            rms_error_worst: rms.iter().copied().fold(0.0, f64::max),
+            max_error: acc.iter().map(|a| a.track_max).fold(0.0, f64::max),
+            success_rate: rms.iter().filter(|&&r| r < thr).count() as f64 / n as f64,
+        }
+    });
     let holdable = subset(&|i| set.holdable[i]);
     Ok(EvalReport {
         driver: driver.name().into(),
@@ -306,6 +344,7 @@ pub fn evaluate(cfg: &Config, env: &mut dyn BatchedEnv, driver: &Driver<'_>, set
         unholdable_count: set.holdable.iter().filter(|h| !**h).count(),
         infeasible_step_fraction: (!cfg.robot.is_planar_two_cable())
             .then(|| (env.infeasible_steps() - infeasible_before) as f64 / (n as f64 * steps as f64)),
+        tracking,
         per_step_mean_error: per_step,
         final_errors,
     })
@@ -391,6 +430,17 @@ pub fn format_report(report: &EvalReport) -> String {
     }
     if a.terminated_fraction > 0.0 {
         s += &format!("  terminated early: {:.1} % of episodes\n", a.terminated_fraction * 100.0);
+    }
+    if let Some(t) = &report.tracking {
+        s += &format!(
+            "  path tracking after {:.2} s: RMS {:.3} mm (worst episode {:.3}), max {:.3} mm, RMS under {:.0} mm: {:.1} %\n",
+            t.settle_time_s,
+            t.rms_error * 1e3,
+            t.rms_error_worst * 1e3,
+            t.max_error * 1e3,
+            report.success_threshold * 1e3,
+            t.success_rate * 100.0
+        );
     }
     s
 }

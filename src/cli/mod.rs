@@ -80,6 +80,8 @@ impl ConfigArgs {
             None => (Config::embedded_default()?, "fast".to_string(), "embedded default".to_string()),
         };
         let cfg = if self.sets.is_empty() { base } else { base.with_overrides(&self.sets, &source)? };
+        // A path's extent against the walls needs its geometry (env/reference.rs).
+        crate::env::reference::check(&cfg).map_err(|m| ConfigError::new(source, m))?;
         Ok((cfg, name))
     }
 

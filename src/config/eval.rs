@@ -23,6 +23,9 @@ pub struct EvalConfig {
     /// backend), `cpu` (the f64 reference: for a hundred pairs far cheaper than a dispatch per
     /// step on a software adapter) or `gpu`.
     pub backend: EvalBackend,
+    /// Time (s) from the start of an episode after which a path's tracking error counts
+    /// toward its RMS and maximum (the approach onto the path is left out): 1 s.
+    pub settle_time_s: f64,
 }
 
 /// Where evaluations run (`eval.backend`).
@@ -57,6 +60,7 @@ impl Default for EvalConfig {
             hold_margin: 0.0,
             select_episodes: 50,
             backend: EvalBackend::Train,
+            settle_time_s: 1.0,
         }
     }
 }
@@ -65,6 +69,7 @@ impl EvalConfig {
     /// Range checks the type system cannot express; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
         require(&[("eval.success_threshold", self.success_threshold)], Bound::Positive)?;
+        require(&[("eval.settle_time_s", self.settle_time_s)], Bound::NonNegative)?;
         if self.episodes == 0 {
             return Err("`eval.episodes` must be at least 1".into());
         }

@@ -9,6 +9,7 @@ use std::path::Path;
 mod apg;
 mod control;
 mod eval;
+mod path;
 mod robot;
 mod sac;
 mod task;
@@ -16,6 +17,7 @@ mod train;
 pub use apg::*;
 pub use control::*;
 pub use eval::*;
+pub use path::*;
 pub use robot::*;
 pub use sac::*;
 pub use task::*;
@@ -46,6 +48,7 @@ pub struct Config {
     pub eval: EvalConfig,
     pub control: ControlConfig,
     pub apg: ApgConfig,
+    pub path: PathConfig,
 }
 
 /// What makes an actor's network, from the section of the learner that trains it
@@ -137,6 +140,10 @@ impl Config {
         self.robot.validate()?;
         self.task.validate()?;
         self.task.validate_for_robot(self.robot.dim())?;
+        self.path.validate(self.task.reference, &self.task, self.robot.dim())?;
+        if self.task.reference != PathKind::Point && self.control.reference == Reference::Quintic {
+            return Err("`control.reference` = \"quintic\" plans a point-to-point move; a path (`task.reference`) is its own reference: use \"step\"".into());
+        }
         if !self.robot.is_planar_two_cable() && self.train.algorithm == Algorithm::Apg {
             return Err(format!(
                 "`train.algorithm` = \"apg\" differentiates the 2-cable planar robot's step only so far; this robot has {} cables in {} dimensions: use \"sac\"",

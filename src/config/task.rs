@@ -146,6 +146,10 @@ pub struct TaskConfig {
     pub residual_fade_speed: f64,
     /// Factor on p_d - p in the relative observation.
     pub obs_error_scale: f64,
+    /// What is tracked: `point` (a target at rest, the paper's task) or a path of `[path]`
+    /// (`circle`, `helix`, `figure8`, `csv`, `waypoints`). A path adds its velocity (d floats)
+    /// to the end of the observation and its acceleration to the PD as feed-forward.
+    pub reference: super::PathKind,
 }
 
 impl Default for TaskConfig {
@@ -174,6 +178,7 @@ impl Default for TaskConfig {
             residual_fade: 0.0,
             residual_fade_speed: 0.0,
             obs_error_scale: 1.0,
+            reference: super::PathKind::Point,
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The `cpu` backend for any point-mass robot (`env/robot.rs`): N environments of d dimensions
 //! and m cables. The paper's robot keeps `CpuEnv` (its exact 2x2 path); `make_env` picks.
 use super::allocation::MAX_M;
+use super::reference::{Cursor, Path, PathSpec};
 use super::robot::{self, RState, Robot, V3};
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput};
 use super::{FLAG_INFEASIBLE, FLAG_INVALID_ACTION, FLAG_TERMINATED, FLAG_TRUNCATED};
@@ -15,6 +16,21 @@ pub struct RobotEnv {
     record_tension: bool,
     /// Steps whose commanded force no tension set in the limits could give, since construction.
     infeasible_steps: u64,
+    /// The path family (`task.reference` != point), each environment's path this episode and
+    /// its waypoint cursor.
+    spec: Option<PathSpec>,
+    paths: Vec<Path>,
+    cursors: Vec<Cursor>,
+    /// Each episode's target draw: the centre a drawn path is built around.
+    drawn: Vec<V3>,
+}
+
+/// Move the state's reference to its step's time on the path (waypoints: the cursor's point).
+fn set_reference(s: &mut RState, path: &Path, cur: &Cursor, dt: f64) {
+    let q = path.at(s.step as f64 * dt, cur);
+    s.target = q.p;
+    s.target_v = q.v;
+    s.target_a = q.a;
 }
 
 /// Floats per environment in a snapshot: p, v, a, target, target_v, start (3 each), t_prev (8).
@@ -29,8 +45,42 @@ impl RobotEnv {
         let mut out = StepOutput::zeroed(num_envs);
         out.obs = vec![0.0; num_envs * r.obs_dim()];
         out.final_obs = vec![0.0; num_envs * r.obs_dim()];
+        let spec = PathSpec::from_config(cfg).map_err(anyhow::Error::msg)?;
         let states = (0..num_envs as u32).map(|i| robot::reset_state(0, i, 0, &r)).collect();
-        Ok(Self { r, seed: 0, states, out, record_tension: false, infeasible_steps: 0 })
+        let mut env = Self { r, seed: 0, states, out, record_tension: false, infeasible_steps: 0, spec, paths: Vec::new(), cursors: vec![Cursor::default(); num_envs], drawn: vec![V3::zeros(); num_envs] };
+        for i in 0..num_envs {
+            env.begin_episode(i);
+        }
+        Ok(env)
+    }
+
+    /// Each environment's path this episode (empty for a point target).
+    pub fn paths(&self) -> &[Path] {
+        &self.paths
+    }
+
+    pub fn cursors(&self) -> &[Cursor] {
+        &self.cursors
+    }
+
+    /// After environment i's state was reset: its path for the episode (drawn around the
+    /// episode's target), the start on the path (`path.start_on_path`), the reference at step 0.
+    fn begin_episode(&mut self, i: usize) {
+        let Some(spec) = &self.spec else { return };
+        let s = &mut self.states[i];
+        self.drawn[i] = s.target;
+        let path = spec.episode_path(self.seed, i as u32, s.episode, s.target);
+        self.cursors[i] = Cursor::default();
+        if spec.cfg.start_on_path {
+            let p0 = path.at(0.0, &self.cursors[i]).p;
+            *s = robot::start_state(p0, p0, s.episode, &self.r);
+        }
+        set_reference(s, &path, &self.cursors[i], self.r.base.dt);
+        if self.paths.len() <= i {
+            self.paths.resize(i + 1, path);
+        } else {
+            self.paths[i] = path;
+        }
     }
 
     pub fn robot(&self) -> &Robot {
@@ -47,7 +97,7 @@ impl RobotEnv {
 
     fn all_obs(&self) -> Vec<f32> {
         let od = self.r.obs_dim();
-        let mut row = [0.0f64; 12];
+        let mut row = [0.0f64; 15];
         let mut out = Vec::with_capacity(self.states.len() * od);
         for s in &self.states {
             robot::observation(s, &self.r, &mut row[..od]);
@@ -57,17 +107,26 @@ impl RobotEnv {
     }
 
     /// One step of every environment, each from its own tensions or actions (`per_env`).
-    fn step_with(&mut self, mut per_env: impl FnMut(usize, &mut RState, &Robot) -> robot::RStepResult) -> Result<&StepOutput> {
+    fn step_with(&mut self, mut per_env: impl FnMut(usize, &mut RState, &Robot, &mut dyn FnMut(&mut RState)) -> robot::RStepResult) -> Result<&StepOutput> {
         let n = self.states.len();
         let (od, m) = (self.r.obs_dim(), self.r.cables);
         if self.record_tension {
             self.out.tension.resize(n * m, 0.0);
         }
         let r = self.r;
-        let mut row = [0.0f64; 12];
+        let mut row = [0.0f64; 15];
         for i in 0..n {
             let s = &mut self.states[i];
-            let res = per_env(i, s, &r);
+            let res = match self.paths.get(i) {
+                Some(path) => {
+                    let cur = &mut self.cursors[i];
+                    per_env(i, s, &r, &mut |s: &mut RState| {
+                        path.advance_cursor(s.p, cur);
+                        set_reference(s, path, cur, r.base.dt);
+                    })
+                }
+                None => per_env(i, s, &r, &mut |_| {}),
+            };
             let mut flags = 0;
             if res.terminated {
                 flags |= FLAG_TERMINATED;
@@ -96,7 +155,9 @@ impl RobotEnv {
                     self.out.final_obs[i * od + k] = row[k] as f32;
                 }
                 *s = robot::reset_state(self.seed, i as u32, s.episode + 1, &r);
+                self.begin_episode(i);
             }
+            let s = &self.states[i];
             robot::observation(s, &r, &mut row[..od]);
             for k in 0..od {
                 self.out.obs[i * od + k] = row[k] as f32;
@@ -137,6 +198,9 @@ impl BatchedEnv for RobotEnv {
         for (i, s) in self.states.iter_mut().enumerate() {
             *s = robot::reset_state(seed, i as u32, 0, &r);
         }
+        for i in 0..self.states.len() {
+            self.begin_episode(i);
+        }
         Ok(self.all_obs())
     }
 
@@ -154,6 +218,9 @@ impl BatchedEnv for RobotEnv {
         for (i, s) in self.states.iter_mut().enumerate() {
             *s = robot::start_state(V3::from(starts[i]), V3::from(targets[i]), 0, &r);
         }
+        for i in 0..n {
+            self.begin_episode(i);
+        }
         Ok(self.all_obs())
     }
 
@@ -167,15 +234,15 @@ impl BatchedEnv for RobotEnv {
         if data.len() != n * w {
             bail!("step needs {} inputs ({} envs x {}), got {}", n * w, n, w, data.len());
         }
-        self.step_with(|i, s, r| {
+        self.step_with(|i, s, r, next| {
             let mut raw = [0.0f64; MAX_M];
             for k in 0..w {
                 raw[k] = data[w * i + k] as f64;
             }
             if is_tension {
-                robot::step_tensions(s, &raw[..w], r)
+                robot::step_tensions_with(s, &raw[..w], r, next)
             } else {
-                robot::step(s, &raw[..w], r)
+                robot::step_with(s, &raw[..w], r, next)
             }
         })
     }
@@ -194,6 +261,10 @@ impl BatchedEnv for RobotEnv {
                 snap.state.extend_from_slice(v.as_slice());
             }
             snap.state.extend_from_slice(&s.t_prev);
+            if self.spec.is_some() {
+                let (c, t) = (self.cursors[snap.step.len()], self.drawn[snap.step.len()]);
+                snap.state.extend_from_slice(&[c.index as f64, c.held as f64, t[0], t[1], t[2]]);
+            }
             snap.step.push(s.step);
             snap.episode.push(s.episode);
         }
@@ -202,25 +273,40 @@ impl BatchedEnv for RobotEnv {
 
     fn restore(&mut self, snap: &EnvSnapshot) -> Result<()> {
         let n = self.states.len();
-        if snap.state.len() != n * SNAP_FLOATS || snap.step.len() != n || snap.episode.len() != n {
-            bail!("snapshot holds {} environments of {} floats, this env has {n} of {SNAP_FLOATS}", snap.step.len(), snap.state.len() / snap.step.len().max(1));
+        // A path's environments carry their waypoint cursor and the target drawn for the episode.
+        let w = SNAP_FLOATS + 5 * self.spec.is_some() as usize;
+        if snap.state.len() != n * w || snap.step.len() != n || snap.episode.len() != n {
+            bail!("snapshot holds {} environments of {} floats, this env has {n} of {w}", snap.step.len(), snap.state.len() / snap.step.len().max(1));
         }
         self.seed = snap.seed;
         for (i, s) in self.states.iter_mut().enumerate() {
-            let x = &snap.state[i * SNAP_FLOATS..(i + 1) * SNAP_FLOATS];
+            let x = &snap.state[i * w..(i + 1) * w];
             let v = |k: usize| V3::new(x[3 * k], x[3 * k + 1], x[3 * k + 2]);
             let mut t_prev = [0.0; MAX_M];
-            t_prev.copy_from_slice(&x[18..]);
-            *s = RState { p: v(0), v: v(1), a: v(2), target: v(3), target_v: v(4), start: v(5), t_prev, step: snap.step[i], episode: snap.episode[i] };
+            t_prev.copy_from_slice(&x[18..SNAP_FLOATS]);
+            *s = RState { p: v(0), v: v(1), a: v(2), target: v(3), target_v: v(4), target_a: V3::zeros(), start: v(5), t_prev, step: snap.step[i], episode: snap.episode[i] };
+            if w > SNAP_FLOATS {
+                self.cursors[i] = Cursor { index: x[SNAP_FLOATS] as u32, held: x[SNAP_FLOATS + 1] as u32 };
+                self.drawn[i] = V3::new(x[SNAP_FLOATS + 2], x[SNAP_FLOATS + 3], x[SNAP_FLOATS + 4]);
+            }
+        }
+        // The episode's path is a function of (seed, env, episode, drawn target): rebuilt, not stored.
+        if let Some(spec) = &self.spec {
+            for i in 0..n {
+                let s = &mut self.states[i];
+                let path = spec.episode_path(self.seed, i as u32, s.episode, self.drawn[i]);
+                set_reference(s, &path, &self.cursors[i], self.r.base.dt);
+                self.paths[i] = path;
+            }
         }
         Ok(())
     }
 
     fn step_pd(&mut self, ctrl: &ControlConfig) -> Result<&StepOutput> {
         let ctrl = ctrl.clone();
-        self.step_with(|_, s, r| {
+        self.step_with(|_, s, r, next| {
             let al = robot::pd_tensions(s, r, &ctrl);
-            let mut res = robot::advance(s, &al.t, r);
+            let mut res = robot::advance_with(s, &al.t, r, next);
             res.infeasible = !al.feasible;
             res
         })

@@ -167,6 +167,7 @@ pub fn from_row(r: &GpuRobotRow) -> RState {
         a: w3(r.a),
         target: w3(r.target),
         target_v: w3(r.target_v),
+        target_a: V3::zeros(),
         start: w3(r.start),
         t_prev,
         step: r.info[0],
@@ -206,6 +207,9 @@ impl GpuRobotEnv {
     pub fn with_context(ctx: Arc<GpuContext>, cfg: &Config, num_envs: usize) -> Result<Self> {
         if num_envs == 0 || num_envs > (1 << 22) {
             bail!("the robot gpu backend serves 1 to 4194304 environments, got {num_envs}");
+        }
+        if cfg.task.reference != crate::config::PathKind::Point {
+            bail!("`task.reference` = {:?}: paths run on the cpu backend only so far (train.backend = \"cpu\", eval.backend = \"cpu\"); the gpu kernel tracks point targets", cfg.task.reference);
         }
         let r = Robot::from_config(cfg)?;
         let n = num_envs;
@@ -547,7 +551,7 @@ impl BatchedEnv for GpuRobotEnv {
             let v = |k: usize| V3::new(x[3 * k], x[3 * k + 1], x[3 * k + 2]);
             let mut t_prev = [0.0; MAX_M];
             t_prev.copy_from_slice(&x[18..]);
-            let s = RState { p: v(0), v: v(1), a: v(2), target: v(3), target_v: v(4), start: v(5), t_prev, step: snap.step[i], episode: snap.episode[i] };
+            let s = RState { p: v(0), v: v(1), a: v(2), target: v(3), target_v: v(4), target_a: V3::zeros(), start: v(5), t_prev, step: snap.step[i], episode: snap.episode[i] };
             self.rows[i] = to_row(&s);
         }
         self.rows_dirty = true;

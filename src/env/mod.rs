@@ -16,6 +16,7 @@ pub mod dynamics;
 pub mod gpu;
 pub mod gpu_robot;
 pub mod jacobian;
+pub mod reference;
 pub mod rng;
 pub mod robot;
 
@@ -156,7 +157,9 @@ pub trait BatchedEnv {
 
 /// Build the backend named by `backend` for `num_envs` environments.
 pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
-    if !cfg.robot.is_planar_two_cable() {
+    // A path runs on the general robot's code (the paper's robot included: the same equations),
+    // so the paper's exact path stays as it is for point targets.
+    if !cfg.robot.is_planar_two_cable() || cfg.task.reference != crate::config::PathKind::Point {
         return match backend {
             Backend::Cpu => Ok(Box::new(RobotEnv::new(cfg, num_envs)?)),
             Backend::Gpu => Ok(Box::new(gpu_robot::GpuRobotEnv::new(cfg, num_envs)?)),

@@ -59,6 +59,8 @@ pub struct Robot {
     pub target_box: Box3,
     /// The workspace's box (`task.walls`, or `task.free_box` for the free workspace).
     pub walls: Box3,
+    /// A path is tracked (`task.reference` != point): the observation ends with its velocity.
+    pub track: bool,
 }
 
 impl Robot {
@@ -92,12 +94,13 @@ impl Robot {
             start_box: Box3::from_config(&cfg.task.start_box),
             target_box: Box3::from_config(&cfg.task.target_box),
             walls: Box3::from_config(walls),
+            track: cfg.task.reference != crate::config::PathKind::Point,
         })
     }
 
-    /// Observation floats: [p, v, a, p_d], d each.
+    /// Observation floats: [p, v, a, p_d], d each, and v_d (d more) when a path is tracked.
     pub fn obs_dim(&self) -> usize {
-        4 * self.dim
+        (4 + self.track as usize) * self.dim
     }
 
     /// Action floats: one per cable, or d for `pd_accel_residual` (an acceleration correction).
@@ -125,6 +128,8 @@ pub struct RState {
     pub target: V3,
     /// The reference velocity (0 for a point target).
     pub target_v: V3,
+    /// The reference acceleration: the PD's feed-forward (0 for a point target).
+    pub target_a: V3,
     /// Where the episode began (the quintic PD reference's start).
     pub start: V3,
     /// Tensions of the step before (0 after a reset): the rate penalty's `t'`.
@@ -277,7 +282,8 @@ pub fn energy(p: V3, v: V3, t: &Tensions, r: &Robot) -> f64 {
     u
 }
 
-/// The observation, 4d floats: [p, v, a, p_d] (`paper`) or [s (p_d - p), v, a / |g|, p_d].
+/// The observation, 4d floats: [p, v, a, p_d] (`paper`) or [s (p_d - p), v, a / |g|, p_d];
+/// then v_d (d floats) when a path is tracked.
 pub fn observation(s: &RState, r: &Robot, out: &mut [f64]) {
     let d = r.dim;
     let (first, acc) = match r.base.observation {
@@ -292,6 +298,11 @@ pub fn observation(s: &RState, r: &Robot, out: &mut [f64]) {
         out[d + k] = s.v[k];
         out[2 * d + k] = acc[k];
         out[3 * d + k] = s.target[k];
+    }
+    if r.track {
+        for k in 0..d {
+            out[4 * d + k] = s.target_v[k];
+        }
     }
 }
 
@@ -316,7 +327,7 @@ pub fn decode_observation(o: &[f64], r: &Robot) -> (V3, V3, V3) {
 /// its velocity), or the quintic from the episode's start.
 pub fn pd_reference(s: &RState, r: &Robot, ctrl: &ControlConfig) -> (V3, V3, V3) {
     match ctrl.reference {
-        Reference::Step => (s.target, s.target_v, V3::zeros()),
+        Reference::Step => (s.target, s.target_v, s.target_a),
         Reference::Quintic => {
             let dur = ctrl.reference_time;
             let d = s.target - s.start;
@@ -344,7 +355,7 @@ pub fn pd_tensions(s: &RState, r: &Robot, ctrl: &ControlConfig) -> Allocation {
 /// The `pd_*` actions' PD: the step reference toward the target with `task`'s gains.
 fn action_pd_acceleration(s: &RState, r: &Robot) -> V3 {
     let g = PdGains { kp: r.base.pd_kp, kd: r.base.pd_kd };
-    desired_acceleration(s, s.target, s.target_v, V3::zeros(), &g)
+    desired_acceleration(s, s.target, s.target_v, s.target_a, &g)
 }
 
 /// The residual's fade near the target and at low speed (`action::residual_fade_factor`).
@@ -390,6 +401,12 @@ pub fn tensions(action: &[f64], s: &RState, r: &Robot) -> (Tensions, bool) {
 
 /// integrate -> walls -> reward -> termination/truncation under tensions t (in the limits).
 pub fn advance(s: &mut RState, t: &Tensions, r: &Robot) -> RStepResult {
+    advance_with(s, t, r, &mut |_| {})
+}
+
+/// `advance`, with `next_ref` moving the state's reference to the new step's time before the
+/// error and reward are taken (a path: the error is to where the reference is now).
+pub fn advance_with(s: &mut RState, t: &Tensions, r: &Robot, next_ref: &mut dyn FnMut(&mut RState)) -> RStepResult {
     let b = &r.base;
     let rate = rate_penalty(s, t, r);
     let (p, v) = integrate(s.p, s.v, t, r);
@@ -419,6 +436,7 @@ pub fn advance(s: &mut RState, t: &Tensions, r: &Robot) -> RStepResult {
     s.a = acceleration(p, t, r);
     s.t_prev = *t;
     s.step += 1;
+    next_ref(s);
     let error = (s.target - p).norm();
     let mut reward = dynamics::reward(error, b) - rate;
     if terminated {
@@ -437,6 +455,11 @@ pub fn advance(s: &mut RState, t: &Tensions, r: &Robot) -> RStepResult {
 
 /// action -> tensions -> advance. No reset here.
 pub fn step(s: &mut RState, action: &[f64], r: &Robot) -> RStepResult {
+    step_with(s, action, r, &mut |_| {})
+}
+
+/// `step` with `advance_with`'s reference update.
+pub fn step_with(s: &mut RState, action: &[f64], r: &Robot, next_ref: &mut dyn FnMut(&mut RState)) -> RStepResult {
     let mut a = [0.0; MAX_M];
     let mut bad = false;
     for (i, x) in action.iter().enumerate().take(r.act_dim()) {
@@ -445,7 +468,7 @@ pub fn step(s: &mut RState, action: &[f64], r: &Robot) -> RStepResult {
         bad |= b;
     }
     let (t, infeasible) = tensions(&a[..r.act_dim()], s, r);
-    let mut out = advance(s, &t, r);
+    let mut out = advance_with(s, &t, r, next_ref);
     out.invalid_action = bad;
     out.infeasible = infeasible;
     out
@@ -453,6 +476,11 @@ pub fn step(s: &mut RState, action: &[f64], r: &Robot) -> RStepResult {
 
 /// A step driven by tensions in newtons, each clamped to its cable's limits (NaN: t_min, flagged).
 pub fn step_tensions(s: &mut RState, tension: &[f64], r: &Robot) -> RStepResult {
+    step_tensions_with(s, tension, r, &mut |_| {})
+}
+
+/// `step_tensions` with `advance_with`'s reference update.
+pub fn step_tensions_with(s: &mut RState, tension: &[f64], r: &Robot, next_ref: &mut dyn FnMut(&mut RState)) -> RStepResult {
     let mut t = [0.0; MAX_M];
     let mut bad = false;
     for j in 0..r.cables {
@@ -463,7 +491,7 @@ pub fn step_tensions(s: &mut RState, tension: &[f64], r: &Robot) -> RStepResult 
             t[j] = tension[j].clamp(r.t_lo[j], r.t_hi[j]);
         }
     }
-    let mut out = advance(s, &t, r);
+    let mut out = advance_with(s, &t, r, next_ref);
     out.invalid_action = bad;
     out
 }
@@ -492,7 +520,7 @@ pub fn sample_pair(seed: u64, env: u32, episode: u32, r: &Robot) -> (V3, V3) {
 /// A state at rest at `start` (clamped onto the walls) heading for `target`, zero tension.
 pub fn start_state(start: V3, target: V3, episode: u32, r: &Robot) -> RState {
     let (p, v) = apply_walls(start, V3::zeros(), &r.walls, r.dim);
-    RState { p, v, a: r.gravity, target, target_v: V3::zeros(), start: p, t_prev: [0.0; MAX_M], step: 0, episode }
+    RState { p, v, a: r.gravity, target, target_v: V3::zeros(), target_a: V3::zeros(), start: p, t_prev: [0.0; MAX_M], step: 0, episode }
 }
 
 /// The state at the beginning of `episode` (`rng::reset_state`).

@@ -37,6 +37,9 @@ pub struct RolloutRow {
     pub reward: f32,
     /// The step ended the episode (a termination, or the last step allowed).
     pub done: bool,
+    /// A path (`task.reference` != point): the reference's position and velocity at the row's
+    /// time (from the observation, f32).
+    pub reference: Option<(V3, V3)>,
 }
 
 /// Errors (naming `what`, exit code 2) unless `p` lies where an episode can be: inside the walls,
@@ -87,7 +90,9 @@ pub fn rollout(cfg: &Config, backend: Backend, start: &[f64], target: &[f64], st
     cfg.task.episode_steps = cfg.task.episode_steps.max(steps.saturating_add(1));
     let planar2 = cfg.robot.is_planar_two_cable();
     let prm = Params::from_config(&cfg);
-    let rob = if planar2 { None } else { Some(Robot::from_config(&cfg)?) };
+    let track = cfg.task.reference != crate::config::PathKind::Point;
+    // A path runs on the general robot's env (`make_env`), the paper's robot included.
+    let rob = if planar2 && !track { None } else { Some(Robot::from_config(&cfg)?) };
     let mut env = env::make_env(&cfg, backend, 1)?;
     env.set_record_tension(true);
     let od = env.obs_dim();
@@ -116,6 +121,9 @@ pub fn rollout(cfg: &Config, backend: Backend, start: &[f64], target: &[f64], st
             }
             Some(r) => robot::decode_observation(&o, r),
         };
+        let d = cfg.robot.dim();
+        let part = |k: usize| V3::from_fn(|i, _| if i < d { o[k * d + i] } else { 0.0 });
+        let reference = track.then(|| (part(3), part(4)));
         rows.push(RolloutRow {
             step: k + 1,
             time: (k + 1) as f64 * cfg.task.dt,
@@ -126,6 +134,7 @@ pub fn rollout(cfg: &Config, backend: Backend, start: &[f64], target: &[f64], st
             error: out.error[0],
             reward: out.reward[0],
             done,
+            reference,
         });
         obs = out.obs.clone();
         if done {
@@ -144,7 +153,8 @@ pub fn input_width(cfg: &Config, tensions: bool) -> usize {
 }
 
 /// The rows as CSV, columns per dimension and cable: `step,time,x,y[,z],vx,vy[,vz],ax,ay[,az],
-/// t1,..,tm,error,reward` (the paper's robot: `step,time,x,y,vx,vy,ax,ay,t1,t2,error,reward`).
+/// t1,..,tm,error,reward` (the paper's robot: `step,time,x,y,vx,vy,ax,ay,t1,t2,error,reward`);
+/// a path adds `ref_x,ref_y[,ref_z],ref_vx,ref_vy[,ref_vz]` before `error`.
 pub fn write_csv(rows: &[RolloutRow], dim: usize, path: &Path) -> Result<()> {
     let axes = &["x", "y", "z"][..dim];
     let m = rows.first().map_or(0, |r| r.tension.len());
@@ -153,6 +163,12 @@ pub fn write_csv(rows: &[RolloutRow], dim: usize, path: &Path) -> Result<()> {
         cols.extend(axes.iter().map(|a| format!("{prefix}{a}")));
     }
     cols.extend((1..=m).map(|j| format!("t{j}")));
+    let track = rows.first().is_some_and(|r| r.reference.is_some());
+    if track {
+        for prefix in ["ref_", "ref_v"] {
+            cols.extend(axes.iter().map(|a| format!("{prefix}{a}")));
+        }
+    }
     cols.extend(["error".into(), "reward".into()]);
     let mut text = cols.join(",") + "\n";
     for r in rows {
@@ -164,6 +180,13 @@ pub fn write_csv(rows: &[RolloutRow], dim: usize, path: &Path) -> Result<()> {
         }
         for t in &r.tension {
             text.push_str(&format!(",{t:.6}"));
+        }
+        if let Some((p, v)) = r.reference {
+            for vec in [p, v] {
+                for k in 0..dim {
+                    text.push_str(&format!(",{:.9}", vec[k]));
+                }
+            }
         }
         text.push_str(&format!(",{:.9},{:.9}\n", r.error, r.reward));
     }

@@ -7,6 +7,7 @@
 pub mod draw;
 pub mod runs;
 pub mod stats;
+pub mod trajectory;
 
 pub use draw::{figure, Band, Panel};
 pub use runs::{load_run, RunCurves};

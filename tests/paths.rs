@@ -243,3 +243,32 @@ fn bad_paths_exit_2_naming_the_field_or_line_and_write_nothing() {
     }
     assert_eq!(Config::default().task.reference, PathKind::Point);
 }
+
+#[test]
+fn rollout_writes_the_reference_beside_the_state_and_plot_draws_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfgf = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/spatial-4cable.toml");
+    let csv = dir.path().join("r.csv");
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_cspr")).args(args).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let c = csv.to_str().unwrap();
+    run(&["rollout", "--config", cfgf, "--set", "task.reference=\"circle\"", "--start", "0.65,0,0", "--target", "0.65,0,0", "--steps", "400", "--controller", "pd", "--backend", "cpu", "--out", c]);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let at = |n: &str| header.iter().position(|h| *h == n).unwrap_or_else(|| panic!("no {n} in {header:?}"));
+    let (ry, rz, y, z, e) = (at("ref_y"), at("ref_z"), at("y"), at("z"), at("error"));
+    for line in text.lines().skip(1) {
+        let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+        // On the 0.3 m circle about the box's centre, and the error is the distance to it.
+        assert!(((v[ry].powi(2) + v[rz].powi(2)).sqrt() - 0.3).abs() < 1e-6);
+        assert!(v[e] + 1e-6 >= ((v[ry] - v[y]).powi(2) + (v[rz] - v[z]).powi(2)).sqrt());
+    }
+    let png = dir.path().join("t.png");
+    run(&["plot", "--trajectory", c, "--out", png.to_str().unwrap()]);
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // The point task's CSV keeps its columns.
+    run(&["rollout", "--config", cfgf, "--start", "0.65,0,0", "--target", "0.6,0,0", "--steps", "5", "--controller", "pd", "--backend", "cpu", "--out", c]);
+    assert!(!std::fs::read_to_string(&csv).unwrap().contains("ref_"));
+}

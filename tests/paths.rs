@@ -227,6 +227,8 @@ fn bad_paths_exit_2_naming_the_field_or_line_and_write_nothing() {
         (vec!["task.reference=\"csv\"".into(), f(&bad_time)], "line 3: time 1".into()),
         (vec!["task.reference=\"waypoints\"".into(), f(&far)], "waypoint 2".into()),
         (vec!["task.reference=\"csv\"".into()], "`path.file`".into()),
+        (vec!["task.reference=\"circle\"".into(), "train.backend=\"gpu\"".into()], "`train.backend`".into()),
+        (vec!["task.reference=\"circle\"".into(), "train.algorithm=\"apg\"".into()], "`train.algorithm`".into()),
     ];
     for (sets, want) in cases {
         let out_dir = dir.path().join("run");

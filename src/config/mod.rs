@@ -144,6 +144,15 @@ impl Config {
         if self.task.reference != PathKind::Point && self.control.reference == Reference::Quintic {
             return Err("`control.reference` = \"quintic\" plans a point-to-point move; a path (`task.reference`) is its own reference: use \"step\"".into());
         }
+        if self.task.reference != PathKind::Point {
+            if self.train.algorithm == Algorithm::Apg {
+                return Err("`train.algorithm` = \"apg\" differentiates the point task's step; a path (`task.reference`) trains with \"sac\"".into());
+            }
+            if self.train.backend == Backend::Gpu || self.eval_backend() == Backend::Gpu {
+                let field = if self.train.backend == Backend::Gpu { "train.backend" } else { "eval.backend" };
+                return Err(format!("`{field}` = \"gpu\": paths (`task.reference`) run on the cpu backend only so far; set it to \"cpu\""));
+            }
+        }
         if !self.robot.is_planar_two_cable() && self.train.algorithm == Algorithm::Apg {
             return Err(format!(
                 "`train.algorithm` = \"apg\" differentiates the 2-cable planar robot's step only so far; this robot has {} cables in {} dimensions: use \"sac\"",

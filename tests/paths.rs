@@ -274,3 +274,18 @@ fn rollout_writes_the_reference_beside_the_state_and_plot_draws_it() {
     run(&["rollout", "--config", cfgf, "--start", "0.65,0,0", "--target", "0.6,0,0", "--steps", "5", "--controller", "pd", "--backend", "cpu", "--out", c]);
     assert!(!std::fs::read_to_string(&csv).unwrap().contains("ref_"));
 }
+
+#[test]
+fn config_checks_name_the_field() {
+    let err = |name: &str, sets: &[&str]| config(name).with_overrides(&sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(), "t").err().expect("refused").message;
+    assert!(err("planar-4cable", &["task.reference=\"helix\""]).contains("`task.reference` = \"helix\" needs a 3-D robot"));
+    assert!(err("spatial-4cable", &["task.reference=\"circle\"", "control.reference=\"quintic\""]).contains("`control.reference`"));
+    assert!(err("spatial-4cable", &["task.reference=\"circle\"", "path.centre=[0.6, 0.0]"]).contains("`path.centre`"));
+    assert!(err("spatial-4cable", &["task.reference=\"circle\"", "path.normal=[0.0, 0.0, 0.0]"]).contains("`path.normal`"));
+    assert!(err("spatial-4cable", &["path.speed_range=[0.5, 0.1]"]).contains("`path.speed_range`"));
+    assert!(err("spatial-4cable", &["eval.settle_time_s=-1.0"]).contains("`eval.settle_time_s`"));
+    // The paper's robot tracks a circle in its plane on the general robot's env.
+    let cfg = with_path("paper-r3", "circle", &["path.radius=0.2", "path.speed=0.3"]);
+    let env = cspr::env::make_env(&cfg, cspr::config::Backend::Cpu, 1).unwrap();
+    assert_eq!(env.obs_dim(), 10);
+}

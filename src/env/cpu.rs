@@ -2,7 +2,7 @@
 use super::dynamics::{self, EnvState, Params, V2};
 use super::rng;
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, ACT_DIM, OBS_DIM};
-use super::{FLAG_INVALID_ACTION, FLAG_TERMINATED, FLAG_TRUNCATED};
+use super::step_flags;
 use crate::config::Config;
 use anyhow::{bail, Result};
 
@@ -105,16 +105,7 @@ impl BatchedEnv for CpuEnv {
             } else {
                 super::action::step(s, raw, &prm)
             };
-            let mut flags = 0;
-            if r.terminated {
-                flags |= FLAG_TERMINATED;
-            }
-            if r.truncated {
-                flags |= FLAG_TRUNCATED;
-            }
-            if r.invalid_action {
-                flags |= FLAG_INVALID_ACTION;
-            }
+            let flags = step_flags(r.terminated, r.truncated, r.invalid_action, false);
             self.out.reward[i] = r.reward as f32;
             self.out.error[i] = r.error as f32;
             self.out.flags[i] = flags;

@@ -4,7 +4,7 @@ use super::allocation::MAX_M;
 use super::reference::{Cursor, Path, PathSpec};
 use super::robot::{self, RState, Robot, V3};
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput};
-use super::{FLAG_INFEASIBLE, FLAG_INVALID_ACTION, FLAG_TERMINATED, FLAG_TRUNCATED};
+use super::step_flags;
 use crate::config::{Config, ControlConfig};
 use anyhow::{bail, Result};
 
@@ -127,20 +127,8 @@ impl RobotEnv {
                 }
                 None => per_env(i, s, &r, &mut |_| {}),
             };
-            let mut flags = 0;
-            if res.terminated {
-                flags |= FLAG_TERMINATED;
-            }
-            if res.truncated {
-                flags |= FLAG_TRUNCATED;
-            }
-            if res.invalid_action {
-                flags |= FLAG_INVALID_ACTION;
-            }
-            if res.infeasible {
-                flags |= FLAG_INFEASIBLE;
-                self.infeasible_steps += 1;
-            }
+            let flags = step_flags(res.terminated, res.truncated, res.invalid_action, res.infeasible);
+            self.infeasible_steps += res.infeasible as u64;
             self.out.reward[i] = res.reward as f32;
             self.out.error[i] = res.error as f32;
             self.out.flags[i] = flags;

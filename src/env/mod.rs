@@ -44,6 +44,14 @@ pub const FLAG_INVALID_ACTION: u32 = 4;
 /// does not flag).
 pub const FLAG_INFEASIBLE: u32 = 8;
 
+/// The `StepOutput::flags` bits of one environment's step, from what the step reported.
+pub fn step_flags(terminated: bool, truncated: bool, invalid_action: bool, infeasible: bool) -> u32 {
+    (terminated as u32) * FLAG_TERMINATED
+        | (truncated as u32) * FLAG_TRUNCATED
+        | (invalid_action as u32) * FLAG_INVALID_ACTION
+        | (infeasible as u32) * FLAG_INFEASIBLE
+}
+
 /// What one batched step returns, row-major over environments.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StepOutput {

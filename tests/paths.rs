@@ -209,6 +209,8 @@ fn bad_paths_exit_2_naming_the_field_or_line_and_write_nothing() {
     std::fs::write(&bad_time, "0,0.6,0,0\n1,0.6,0.1,0\n1,0.6,0.2,0\n").unwrap();
     let far = dir.path().join("far.csv");
     std::fs::write(&far, "0.6,0,0\n0.6,0.9,0\n").unwrap();
+    let good = dir.path().join("good.csv");
+    std::fs::write(&good, "0.6,0,0\n0.6,0.1,0\n").unwrap();
     let f = |p: &std::path::Path| format!("path.file=\"{}\"", p.display());
     let cases: Vec<(Vec<String>, String)> = vec![
         (vec!["task.reference=\"circle\"".into(), "path.radius=0.5".into()], "`path.radius`".into()),
@@ -221,7 +223,8 @@ fn bad_paths_exit_2_naming_the_field_or_line_and_write_nothing() {
         (vec!["task.reference=\"csv\"".into(), f(&bad_time)], "line 3: time 1".into()),
         (vec!["task.reference=\"waypoints\"".into(), f(&far)], "waypoint 2".into()),
         (vec!["task.reference=\"csv\"".into()], "`path.file`".into()),
-        (vec!["task.reference=\"circle\"".into(), "train.algorithm=\"apg\"".into()], "`train.algorithm`".into()),
+        // APG differentiates the periodic paths only (tests/apg_paths.rs trains on circles).
+        (vec!["task.reference=\"waypoints\"".into(), f(&good), "train.algorithm=\"apg\"".into()], "`train.algorithm`".into()),
     ];
     for (sets, want) in cases {
         let out_dir = dir.path().join("run");

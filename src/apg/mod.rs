@@ -28,7 +28,9 @@ use crate::nn::{Adam, AdamConfig, Kernels, MlpGrads, MlpTape, StateSource};
 use crate::sac::Actor;
 
 mod model;
+mod tracking;
 pub use model::{CentralDifferences, Model, StepInfo};
+pub use tracking::{TrackState, Tracking};
 
 /// What one rollout measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

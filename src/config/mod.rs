@@ -156,8 +156,8 @@ impl Config {
             return Err("`control.reference` = \"quintic\" plans a point-to-point move; a path (`task.reference`) is its own reference: use \"step\"".into());
         }
         if self.task.reference != PathKind::Point {
-            if self.train.algorithm == Algorithm::Apg {
-                return Err("`train.algorithm` = \"apg\" differentiates the point task's step; a path (`task.reference`) trains with \"sac\"".into());
+            if self.train.algorithm == Algorithm::Apg && matches!(self.task.reference, PathKind::Csv | PathKind::Waypoints) {
+                return Err("`train.algorithm` = \"apg\" tracks the periodic paths (circle, helix, figure8): a timed CSV or untimed waypoints (`task.reference`) train with \"sac\"".into());
             }
         }
         if self.robot.is_platform() && self.train.algorithm == Algorithm::Apg {

@@ -128,6 +128,20 @@ fn set_reference(s: &mut RState, path: &Path, cur: &Cursor, dt: f64) {
     s.target_a = q.a;
 }
 
+/// The path of an episode that `s` (just reset) begins, drawn around its target by the family
+/// of `spec`: the state moved onto the path at rest (`path.start_on_path`) and its reference set
+/// to step 0's. One home for every learner that starts episodes on paths (this env, APG).
+pub fn begin_episode_path(spec: &PathSpec, seed: u64, env: u32, s: &mut RState, r: &Robot) -> Path {
+    let path = spec.episode_path(seed, env, s.episode, s.target);
+    let start = Cursor::default();
+    if spec.cfg.start_on_path {
+        let p0 = path.at(0.0, &start).p;
+        *s = robot::start_state(p0, p0, s.episode, r);
+    }
+    set_reference(s, &path, &start, r.base.dt);
+    path
+}
+
 /// Floats per environment in a snapshot: p, v, a, target, target_v, start (3 each), t_prev (8).
 const SNAP_FLOATS: usize = 18 + MAX_M;
 
@@ -214,13 +228,8 @@ impl RobotEnv {
         let Some(spec) = &self.spec else { return };
         let s = &mut self.states[i];
         self.drawn[i] = s.target;
-        let path = spec.episode_path(self.seed, i as u32, s.episode, s.target);
         self.cursors[i] = Cursor::default();
-        if spec.cfg.start_on_path {
-            let p0 = path.at(0.0, &self.cursors[i]).p;
-            *s = robot::start_state(p0, p0, s.episode, &self.r);
-        }
-        set_reference(s, &path, &self.cursors[i], self.r.base.dt);
+        let path = begin_episode_path(spec, self.seed, i as u32, s, &self.r);
         if self.paths.len() <= i {
             self.paths.resize(i + 1, path);
         } else {

@@ -32,6 +32,7 @@ use num_dual::DualSVec64;
 use super::action;
 use super::allocation::{Dual, Real, MAX_M};
 use super::dynamics::{observation, EnvState, Params, StepResult, V2};
+use super::reference::RefPoint;
 use super::robot::{self, RState, RStepResult, Robot, V3};
 use crate::env::{ACT_DIM, OBS_DIM};
 
@@ -292,9 +293,30 @@ fn robot_outputs<T: Real>(s: &RState<T>, reward: T, r: &Robot) -> Vec<T> {
     out
 }
 
+/// The reference a tracking step moves to: the path's point at a time (s). It depends on time
+/// alone, not on the state, so it enters the Jacobians as a constant.
+pub type ReferenceAt<'a> = &'a dyn Fn(f64) -> RefPoint;
+
+/// Move `s`'s reference to its step's time (`path(s.step dt)`), in any scalar.
+fn move_reference<T: Real>(s: &mut RState<T>, path: ReferenceAt<'_>, dt: f64) {
+    let q = path(s.step as f64 * dt);
+    s.target = q.p.map(T::cst);
+    s.target_v = q.v.map(T::cst);
+    s.target_a = q.a.map(T::cst);
+}
+
+/// [`robot::step`], or with `path` its tracking step (`robot::step_with`, the reference moved
+/// to the next step's time before the reward reads it).
+fn robot_step_on<T: Real>(s: &mut RState<T>, u: &[T], r: &Robot, path: Option<ReferenceAt<'_>>) -> RStepResult<T> {
+    match path {
+        None => robot::step(s, u, r),
+        Some(f) => robot::step_with(s, u, r, &mut |s: &mut RState<T>| move_reference(s, f, r.base.dt)),
+    }
+}
+
 /// The Jacobians of [`robot::step`] with dual numbers D (WIDTH >= 2d + m + act_dim): inputs
 /// p, v, t_prev and the action seeded in that order (the step does not read `a`).
-fn robot_jacobian_dual<D: Forward>(s: &RState, u: &[f64], r: &Robot) -> StepJacobian {
+fn robot_jacobian_dual<D: Forward>(s: &RState, u: &[f64], r: &Robot, path: Option<ReferenceAt<'_>>) -> StepJacobian {
     let (d, m, na) = (r.dim, r.cables, r.act_dim());
     let ns = robot_state_dim(r);
     assert!(2 * d + m + na <= D::WIDTH, "dual numbers of {} lanes for {} inputs", D::WIDTH, 2 * d + m + na);
@@ -320,7 +342,7 @@ fn robot_jacobian_dual<D: Forward>(s: &RState, u: &[f64], r: &Robot) -> StepJaco
         episode: s.episode,
     };
     let ud: Vec<D> = (0..na).map(|j| seed(u[j], 2 * d + m + j)).collect();
-    let res = robot::step(&mut sd, &ud, r);
+    let res = robot_step_on(&mut sd, &ud, r, path);
     let out = robot_outputs(&sd, res.reward, r);
     // Input index of state column k ([p, v, a, t_prev]); `a` is not read.
     let input_of = |k: usize| -> Option<usize> {
@@ -347,21 +369,27 @@ fn robot_jacobian_dual<D: Forward>(s: &RState, u: &[f64], r: &Robot) -> StepJaco
 /// [`robot::step`] from `s` under `u` (`act_dim` entries), with its exact Jacobians (dual
 /// numbers of the smallest width of 8, 12, 16, 24 that holds the 2d + m + act_dim inputs).
 pub fn robot_step_derivatives(s: &RState, u: &[f64], r: &Robot) -> RobotStepDerivatives {
+    robot_step_derivatives_on(s, u, r, None)
+}
+
+/// [`robot_step_derivatives`] of the tracking step: the reference moved along `path` (a
+/// function of time; `None`: the point task's fixed target).
+pub fn robot_step_derivatives_on(s: &RState, u: &[f64], r: &Robot, path: Option<ReferenceAt<'_>>) -> RobotStepDerivatives {
     let inputs = 2 * r.dim + r.cables + r.act_dim();
     let jac = match inputs {
-        0..=8 => robot_jacobian_dual::<Dual<8>>(s, u, r),
-        9..=12 => robot_jacobian_dual::<Dual<12>>(s, u, r),
-        13..=16 => robot_jacobian_dual::<Dual<16>>(s, u, r),
-        _ => robot_jacobian_dual::<Dual<24>>(s, u, r),
+        0..=8 => robot_jacobian_dual::<Dual<8>>(s, u, r, path),
+        9..=12 => robot_jacobian_dual::<Dual<12>>(s, u, r, path),
+        13..=16 => robot_jacobian_dual::<Dual<16>>(s, u, r, path),
+        _ => robot_jacobian_dual::<Dual<24>>(s, u, r, path),
     };
     let mut next = *s;
-    let result = robot::step(&mut next, u, r);
+    let result = robot_step_on(&mut next, u, r, path);
     RobotStepDerivatives { next, result, jac }
 }
 
 /// [`robot_step_derivatives`] computed with num-dual's `DualSVec64` (the reference for the tests).
 pub fn robot_step_derivatives_num_dual(s: &RState, u: &[f64], r: &Robot) -> RobotStepDerivatives {
-    let jac = robot_jacobian_dual::<DualSVec64<24>>(s, u, r);
+    let jac = robot_jacobian_dual::<DualSVec64<24>>(s, u, r, None);
     let mut next = *s;
     let result = robot::step(&mut next, u, r);
     RobotStepDerivatives { next, result, jac }
@@ -369,10 +397,15 @@ pub fn robot_step_derivatives_num_dual(s: &RState, u: &[f64], r: &Robot) -> Robo
 
 /// [`robot_step_derivatives`] by central differences of half-width `h` (for tests and the bench).
 pub fn robot_step_derivatives_fd(s: &RState, u: &[f64], r: &Robot, h: f64) -> RobotStepDerivatives {
+    robot_step_derivatives_fd_on(s, u, r, h, None)
+}
+
+/// [`robot_step_derivatives_fd`] of the tracking step (see [`robot_step_derivatives_on`]).
+pub fn robot_step_derivatives_fd_on(s: &RState, u: &[f64], r: &Robot, h: f64, path: Option<ReferenceAt<'_>>) -> RobotStepDerivatives {
     let (ns, na) = (robot_state_dim(r), r.act_dim());
     let run = |x: &[f64], u: &[f64]| -> Vec<f64> {
         let mut st = robot_with_state(s, x, r);
-        let res = robot::step(&mut st, u, r);
+        let res = robot_step_on(&mut st, u, r, path);
         robot_outputs(&st, res.reward, r)
     };
     let x0 = robot_state_vector(s, r);
@@ -405,7 +438,7 @@ pub fn robot_step_derivatives_fd(s: &RState, u: &[f64], r: &Robot, h: f64) -> Ro
         column(k, true);
     }
     let mut next = *s;
-    let result = robot::step(&mut next, u, r);
+    let result = robot_step_on(&mut next, u, r, path);
     RobotStepDerivatives { next, result, jac }
 }
 

@@ -15,9 +15,10 @@ use super::provenance::RunRecord;
 use super::run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, resume_record, run_loop, save_run_checkpoint, start_run_dir};
 use super::run_loop::{Evaluation, LoopParts, TrainLoop};
 use super::{lr_scale, Progress, RunSummary};
-use crate::apg::{ApgLearner, Model};
+use crate::apg::{ApgLearner, Model, TrackState, Tracking};
 use crate::config::Config;
 use crate::env::dynamics::Params;
+use crate::env::reference::PathSpec;
 use crate::env::robot::{self, Robot};
 use crate::env::rng;
 use crate::metrics::{MetricsLog, MetricsRow};
@@ -30,15 +31,20 @@ use std::time::Instant;
 /// The learner's file in a checkpoint.
 const LEARNER_FILE: &str = "apg.safetensors";
 
-/// The physics the rollouts differentiate: the paper's exact path, or any point-mass robot.
-#[derive(Debug, Clone, Copy)]
+/// The physics the rollouts differentiate: the paper's exact path, any point-mass robot at a
+/// point target, or one tracking the periodic paths of `[path]`'s family.
+#[derive(Debug, Clone)]
 enum Physics {
     Paper(Params),
     Robot(Robot),
+    Tracking(Tracking, PathSpec),
 }
 
 impl Physics {
     fn of(cfg: &Config) -> Result<Self> {
+        if let Some(spec) = PathSpec::from_config(cfg).map_err(anyhow::Error::msg)? {
+            return Ok(Self::Tracking(Tracking { robot: Robot::from_config(cfg)? }, spec));
+        }
         Ok(if cfg.robot.is_planar_two_cable() { Self::Paper(Params::from_config(cfg)) } else { Self::Robot(Robot::from_config(cfg)?) })
     }
 
@@ -47,6 +53,7 @@ impl Physics {
         match self {
             Self::Paper(p) => (p.obs_dim(), p.act_dim()),
             Self::Robot(r) => (Model::obs_dim(r), Model::act_dim(r)),
+            Self::Tracking(t, _) => (Model::obs_dim(t), Model::act_dim(t)),
         }
     }
 }
@@ -144,9 +151,12 @@ impl TrainLoop for ApgTrainer {
     }
     /// One iteration: fresh pairs (and tail pairs), one rollout, one Adam step.
     fn iterate(&mut self) -> Result<()> {
-        match self.physics {
+        match self.physics.clone() {
             Physics::Paper(prm) => self.iterate_on(&prm, |seed, env, episode| rng::reset_state(seed, env, episode, &prm)),
             Physics::Robot(r) => self.iterate_on(&r, |seed, env, episode| robot::reset_state(seed, env, episode, &r)),
+            Physics::Tracking(t, spec) => self.iterate_on(&t, |seed, env, episode| {
+                TrackState::begin(&spec, seed, env, episode, &t.robot).expect("Config::validate lets APG track periodic paths only")
+            }),
         }
     }
     fn actor(&self) -> Actor {

@@ -182,6 +182,64 @@ fn force_scale(pr: AllocProblem) -> f32 {
     return s;
 }
 
+struct FastPath {
+    t: array<f32, 8>,
+    ok: bool,
+}
+
+// The fast path (allocation/mod.rs `interior_optimum`): t = t_mid + d, d the minimum-norm
+// solution of A d = f - A t_mid from A^T = Q R (Gram-Schmidt, each row projected twice); the
+// QP's optimum where it lies within every limit and gives the force.
+fn interior_optimum(pr: AllocProblem) -> FastPath {
+    var p = pr;
+    var c: array<f32, 8>;
+    for (var j = 0u; j < ALLOC_M; j++) {
+        c[j] = 0.5 * (p.t_min[j] + p.t_max[j]);
+    }
+    var ac = alloc_apply(pr, c);
+    var q: array<array<f32, 8>, 8>;
+    var rr: array<array<f32, 8>, 8>;
+    var ok = true;
+    for (var i = 0u; i < ALLOC_N; i++) {
+        var v = p.a[i];
+        let norm0 = sqrt(dot8(v, v, ALLOC_M));
+        for (var sweep = 0u; sweep < 2u; sweep++) {
+            for (var k = 0u; k < i; k++) {
+                let d = dot8(q[k], v, ALLOC_M);
+                rr[k][i] += d;
+                for (var j = 0u; j < ALLOC_M; j++) {
+                    v[j] -= d * q[k][j];
+                }
+            }
+        }
+        let nv = sqrt(dot8(v, v, ALLOC_M));
+        ok = ok & (nv > ALLOC_RANK_TOL * norm0);
+        rr[i][i] = max(nv, 1e-30);
+        for (var j = 0u; j < ALLOC_M; j++) {
+            q[i][j] = v[j] / rr[i][i];
+        }
+    }
+    var z: array<f32, 8>;
+    for (var i = 0u; i < ALLOC_N; i++) {
+        var s = p.f[i] - ac[i];
+        for (var k = 0u; k < i; k++) {
+            s -= rr[k][i] * z[k];
+        }
+        z[i] = s / rr[i][i];
+    }
+    var t: array<f32, 8>;
+    for (var j = 0u; j < ALLOC_M; j++) {
+        var s = c[j];
+        for (var i = 0u; i < ALLOC_N; i++) {
+            s += q[i][j] * z[i];
+        }
+        t[j] = s;
+        ok = ok & (p.t_min[j] <= s) & (s <= p.t_max[j]);
+    }
+    ok = ok & (alloc_residual(pr, t) <= ALLOC_FEAS_TOL * force_scale(pr));
+    return FastPath(t, ok);
+}
+
 // Phase 1: bounded-variable least squares (allocation/mod.rs `bounded_least_squares`).
 fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
     var p = pr;
@@ -364,6 +422,15 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
 // (The f64 version's non-finite-input guard is the caller's: the kernel's inputs are checked
 // where they are made.)
 fn allocate(pr: AllocProblem) -> Allocation {
+    let fp = interior_optimum(pr);
+    if (fp.ok) {
+        return Allocation(fp.t, true, alloc_residual(pr, fp.t), vec2u(0u, 0u), true);
+    }
+    return allocate_active_set(pr);
+}
+
+// `allocate` without its fast path: both phases.
+fn allocate_active_set(pr: AllocProblem) -> Allocation {
     let p1 = bounded_least_squares(pr);
     let r1 = alloc_residual(pr, p1.t);
     if (!(r1 <= ALLOC_FEAS_TOL * force_scale(pr))) {

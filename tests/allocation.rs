@@ -10,7 +10,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use cspr::config::Config;
-use cspr::env::allocation::{allocate, holdable, improved_closed_form, iteration_bound, wrench, Allocation, Limits, Structure, MAX_N};
+use cspr::env::allocation::{allocate, allocate_active_set, holdable, improved_closed_form, interior_optimum, iteration_bound, wrench, Allocation, Limits, Structure, MAX_N};
 use cspr::env::control::box_lsq_tensions;
 use cspr::env::dynamics::{cable_units, Params, V2};
 use rand::{Rng, SeedableRng};
@@ -186,6 +186,35 @@ fn agrees_with_clarabel_on_random_geometries_and_wrenches() {
         // Both kinds of wrench must be exercised for the comparison to mean anything.
         assert!(st.feasible >= 300 && st.infeasible >= 100, "{fam:?}: {st:?}");
         assert!(st.flag_disagree <= 3, "{fam:?}: {st:?}");
+    }
+}
+
+/// The fast path (the closed form's first pass, taken where it lands inside every limit) is the
+/// QP's optimum: it gives the two active-set phases' tensions to rounding and the same flag, on
+/// every family; where it does not apply, `allocate` is the phases themselves, bit for bit.
+#[test]
+fn fast_path_gives_the_active_set_answer() {
+    for (fam, seed) in [(Family::Planar2, 16), (Family::Planar4, 11), (Family::Spatial4, 12), (Family::Spatial8, 13), (Family::Random3, 14), (Family::Random6x8, 15)] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut fast, mut worst) = (0usize, 0.0f64);
+        for case in 0..CASES {
+            let (a, lim, f) = draw(fam, &mut rng);
+            let m = a.m();
+            let (al, slow) = (allocate(&a, &f, &lim), allocate_active_set(&a, &f, &lim));
+            assert_eq!(al.feasible, slow.feasible, "{fam:?} case {case}: the flag");
+            match interior_optimum(&a, &f, &lim) {
+                Some(t) => {
+                    fast += 1;
+                    assert_eq!(&al.t[..m], &t[..m], "{fam:?} case {case}: allocate takes the fast path where it applies");
+                    let dev = (0..m).map(|j| (al.t[j] - slow.t[j]).abs()).fold(0.0, f64::max);
+                    assert!(dev <= 1e-9, "{fam:?} case {case}: {dev:e} N from the active-set answer");
+                    worst = worst.max(dev);
+                }
+                None => assert_eq!(al, slow, "{fam:?} case {case}: off the fast path allocate is the active set"),
+            }
+        }
+        println!("{fam:?}: {CASES} cases, {fast} on the fast path, max |t_fast - t_active_set| {worst:.2e} N");
+        assert!(fast >= 100, "{fam:?}: the fast path must be exercised ({fast} of {CASES})");
     }
 }
 

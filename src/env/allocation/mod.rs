@@ -535,6 +535,21 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
     if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
         return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
     }
+    if let Some(t) = interior_optimum(a, f, lim) {
+        return Allocation { t, feasible: true, residual: a.residual(&t, f), iterations: [0, 0], converged: true };
+    }
+    allocate_active_set(a, f, lim)
+}
+
+/// [`allocate`] without its fast path: the two active-set phases on every wrench (for the
+/// tests that hold the fast path to them, and for comparison).
+pub fn allocate_active_set(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
+    let m = a.m;
+    let mut mid = [0.0; MAX_M];
+    mid[..m].copy_from_slice(&lim.mid()[..m]);
+    if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
+        return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
+    }
     let (t1, aset, it1, ok1) = bounded_least_squares(a, f, lim);
     let r1 = a.residual(&t1, f);
     if !(r1 <= FEAS_TOL * force_scale(a, f, lim)) {
@@ -542,6 +557,74 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
     }
     let (t2, it2, ok2) = min_norm_tensions(a, lim, &t1, aset);
     Allocation { t: t2, feasible: true, residual: a.residual(&t2, f), iterations: [it1, it2], converged: ok1 && ok2 }
+}
+
+/// The fast path of [`allocate`] (the first pass of the closed form, Pott, Bruckmann, Mikelsons
+/// 2009): t = t_mid + A^T y with (A A^T) y = f - A t_mid, the minimum-norm correction from the
+/// middle of the range. Where it lies within every limit and gives the force (within
+/// [`FEAS_TOL`]) it is the QP's optimum itself (the unique point of t_mid + range(A^T) on
+/// A t = f), so both phases would end there; that is the common case of a pretensioned robot,
+/// and it costs one QR of A^T (n Gram-Schmidt steps) instead of their iterations. None
+/// otherwise: a limit crossed, or a row of A within [`RANK_TOL`] of the span of those before.
+pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<[f64; MAX_M]> {
+    let (n, m) = (a.n, a.m);
+    let c = lim.mid();
+    let ac = a.apply(&c);
+    // A^T = Q R by modified Gram-Schmidt on the rows of A, each projected twice (the
+    // reorthogonalisation of `lstsq`): the normal equations (A A^T) would square the condition.
+    let mut q = [[0.0; MAX_M]; MAX_N];
+    let mut rr = [[0.0; MAX_N]; MAX_N];
+    for i in 0..n {
+        let mut v = a.a[i];
+        let mut norm0 = 0.0;
+        for j in 0..m {
+            norm0 += v[j] * v[j];
+        }
+        for _sweep in 0..2 {
+            for k in 0..i {
+                let mut d = 0.0;
+                for j in 0..m {
+                    d += q[k][j] * v[j];
+                }
+                rr[k][i] += d;
+                for j in 0..m {
+                    v[j] -= d * q[k][j];
+                }
+            }
+        }
+        let mut nv = 0.0;
+        for j in 0..m {
+            nv += v[j] * v[j];
+        }
+        let nv = nv.sqrt();
+        if !(nv > RANK_TOL * norm0.sqrt()) {
+            return None;
+        }
+        rr[i][i] = nv;
+        for j in 0..m {
+            q[i][j] = v[j] / nv;
+        }
+    }
+    // A d = R^T Q^T d = f - A t_mid: R^T z = f - A t_mid, d = Q z (in the row space: minimum norm).
+    let mut z = [0.0; MAX_N];
+    for i in 0..n {
+        let mut s = f[i] - ac[i];
+        for k in 0..i {
+            s -= rr[k][i] * z[k];
+        }
+        z[i] = s / rr[i][i];
+    }
+    let mut t = [0.0; MAX_M];
+    let mut inside = true;
+    for j in 0..m {
+        let mut s = c[j];
+        for i in 0..n {
+            s += q[i][j] * z[i];
+        }
+        t[j] = s;
+        inside &= lim.t_min[j] <= s && s <= lim.t_max[j];
+    }
+    (inside && a.residual(&t, f) <= FEAS_TOL * force_scale(a, f, lim)).then_some(t)
 }
 
 /// Can the robot be held at rest: is `f_hold` (the force the cables must supply at rest, -m g for

@@ -10,6 +10,7 @@
 pub mod adam;
 pub mod kernels;
 pub mod mlp;
+pub mod native;
 pub mod params;
 
 pub use adam::{Adam, AdamConfig};

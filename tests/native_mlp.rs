@@ -40,7 +40,7 @@ fn compare(sizes: &[usize], act: Activation, rows: usize, out_cols: usize, passe
     let xs: Vec<Vec<f32>> = (0..passes).map(|_| uniform(rows * n_in, 2.0, &mut rng)).collect();
     let gs: Vec<Vec<f32>> = (0..passes).map(|_| uniform(rows * out_cols, 1.0, &mut rng)).collect();
     let mut tape = NativeTape::default();
-    tape.reset(&native, rows, out_cols);
+    tape.reset(&native, rows, out_cols, passes);
     let mut candle_grads: Option<MlpGrads> = None;
     let mut candle_tapes = Vec::new();
     for (p, x) in xs.iter().enumerate() {
@@ -119,7 +119,7 @@ fn a_pass_is_a_pure_function_of_its_rows() {
     let g = uniform(16 * 2, 1.0, &mut rng);
     let run = |passes: &[&[f32]]| {
         let mut tape = NativeTape::default();
-        tape.reset(&native, 16, 2);
+        tape.reset(&native, 16, 2, passes.len());
         let mut out = vec![0f32; 32];
         for p in passes {
             native.forward(p, 16, 2, &mut tape, &mut out);

@@ -20,7 +20,7 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::config::{ApgConfig, MatmulPrecision};
+use crate::config::{ApgActorBackend, ApgConfig, MatmulPrecision};
 use crate::env::jacobian::StepJacobian;
 use crate::env::{ACT_DIM, OBS_DIM};
 use crate::io::tensorfile::{TensorFile, TensorFileWriter};
@@ -28,7 +28,9 @@ use crate::nn::{Adam, AdamConfig, Kernels, MlpGrads, MlpTape, StateSource};
 use crate::sac::Actor;
 
 mod model;
+mod native;
 pub use model::{CentralDifferences, Model, StepInfo};
+pub use native::{rollout_gradient_native, NativeWorkspace, BLOCK_ROWS};
 
 /// What one rollout measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -258,6 +260,8 @@ pub struct ApgLearner {
     cfg: ApgConfig,
     iterations: u64,
     lr_scale: f64,
+    /// The native rollout's buffers (no state: not saved).
+    workspace: NativeWorkspace,
 }
 
 /// Names in the learner file (`apg.safetensors`).
@@ -291,7 +295,7 @@ impl ApgLearner {
             adam.v[i] = am.get_with_hints(p.dims(), &format!("v{i}"), candle_nn::Init::Const(0.0))?;
         }
         adam.step = src.counter(ADAM_STEP)?;
-        Ok(Self { actor, adam, cfg: apg.clone(), iterations: src.counter(ITERATIONS)?, lr_scale: 1.0 })
+        Ok(Self { actor, adam, cfg: apg.clone(), iterations: src.counter(ITERATIONS)?, lr_scale: 1.0, workspace: NativeWorkspace::default() })
     }
 
     pub fn actor(&self) -> &Actor {
@@ -311,7 +315,10 @@ impl ApgLearner {
     /// One rollout from `starts` (weighted by `pair_weights`), one Adam step on its clipped gradient (not taken if the
     /// gradient is not finite: the error says so and the learner is unchanged).
     pub fn update<M: Model>(&mut self, starts: &[M::State], pair_weights: &[f64], model: &M, pool: &rayon::ThreadPool) -> Result<RolloutStats> {
-        let (stats, grads) = rollout_gradient(&self.actor, starts, pair_weights, model, &self.cfg, pool)?;
+        let (stats, grads) = match self.cfg.actor_backend {
+            ApgActorBackend::Native => rollout_gradient_native(&self.actor, starts, pair_weights, model, &self.cfg, pool, &mut self.workspace)?,
+            ApgActorBackend::Candle => rollout_gradient(&self.actor, starts, pair_weights, model, &self.cfg, pool)?,
+        };
         ensure!(stats.grad_norm.is_finite(), "the gradient is not finite (norm {})", stats.grad_norm);
         // Ascent on the reward: Adam minimises, so it gets -grad, scaled to at most grad_clip.
         let clip = self.cfg.grad_clip;

@@ -8,8 +8,11 @@
 //!   fastest of 7 passes);
 //! - `"bench": "apg_update"`: APG updates (`ApgLearner::update`: one rollout of
 //!   `train.num_envs` pairs x `apg.horizon` steps, its backward pass and one Adam step) per
-//!   second, per thread count and derivative kind, with the env steps per second they imply and
-//!   this process's on-CPU share (below `threads` when other processes compete for the cores).
+//!   second, per thread count, derivative kind and actor path (`apg.actor_backend`: `native`,
+//!   `nn::native` in blocks of pairs, or `candle`, the reference), with the env steps per second
+//!   they imply and this process's on-CPU share (below `threads` when other processes compete
+//!   for the cores). The rows of one actor path and thread count run back to back, and the
+//!   paths alternate, so that a ratio is read within one stretch of the machine's load.
 use std::io::Write;
 use std::time::Instant;
 
@@ -19,7 +22,7 @@ use serde::Serialize;
 
 use super::process_cpu_ns;
 use crate::apg::{ApgLearner, CentralDifferences, Model};
-use crate::config::Config;
+use crate::config::{ApgActorBackend, Config};
 use crate::env::dynamics::Params;
 use crate::env::jacobian::FD_STEP;
 use crate::env::robot::{self, Robot};
@@ -42,6 +45,8 @@ pub struct ApgBenchSpec {
     /// Timed updates per row (after one untimed warm-up update).
     pub updates: usize,
     pub derivatives: Vec<Derivatives>,
+    /// The actor paths to time.
+    pub actors: Vec<ApgActorBackend>,
     /// States of the Jacobian timing.
     pub states: usize,
 }
@@ -75,6 +80,7 @@ struct UpdateRow {
     #[serde(flatten)]
     sizes: Sizes,
     derivatives: Derivatives,
+    actor: ApgActorBackend,
     threads: usize,
     envs: usize,
     horizon: usize,
@@ -90,6 +96,7 @@ struct UpdateRow {
 /// Run the bench on `cfg`'s robot, one line per row to `out` (JSON lines, or a table).
 pub fn bench_apg(cfg: &Config, spec: &ApgBenchSpec, json: bool, out: &mut dyn Write) -> Result<()> {
     ensure!(spec.updates > 0 && spec.states > 0, "--updates and --states must be at least 1");
+    ensure!(!spec.actors.is_empty() && !spec.derivatives.is_empty(), "no actor path or derivative kind to time");
     let r = &cfg.robot;
     let name = if r.is_planar_two_cable() { "paper" } else { "robot" };
     if r.is_planar_two_cable() {
@@ -159,8 +166,9 @@ fn run<M: Model>(
     let weights = vec![1.0; n];
     for &threads in &spec.threads {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-        for &d in &spec.derivatives {
-            let mut learner = ApgLearner::with_dims(&cfg.apg, &Device::Cpu, seed, (model.obs_dim(), na))?;
+        for (&d, &actor) in spec.derivatives.iter().flat_map(|d| spec.actors.iter().map(move |a| (d, a))) {
+            let apg = crate::config::ApgConfig { actor_backend: actor, ..cfg.apg.clone() };
+            let mut learner = ApgLearner::with_dims(&apg, &Device::Cpu, seed, (model.obs_dim(), na))?;
             let central = CentralDifferences { model, h: FD_STEP };
             let update = |l: &mut ApgLearner| -> Result<u64> {
                 Ok(match d {
@@ -184,6 +192,7 @@ fn run<M: Model>(
                 bench: "apg_update",
                 sizes: sizes.clone(),
                 derivatives: d,
+                actor,
                 threads,
                 envs: n,
                 horizon: cfg.apg.horizon,
@@ -199,8 +208,8 @@ fn run<M: Model>(
             } else {
                 writeln!(
                     out,
-                    "{:?} derivatives, {threads} threads: {:.2} updates/s ({:.3} s each, {:.3e} env steps/s, cpu share {:?})",
-                    d, row.updates_per_s, row.s_per_update, row.env_steps_per_s, row.cpu_share
+                    "{:?} derivatives, {:?} actor, {threads} threads: {:.2} updates/s ({:.3} s each, {:.3e} env steps/s, cpu share {:?})",
+                    d, actor, row.updates_per_s, row.s_per_update, row.env_steps_per_s, row.cpu_share
                 )?;
             }
             out.flush()?;

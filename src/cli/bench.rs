@@ -55,6 +55,9 @@ pub(super) enum BenchCmd {
         /// Step derivatives: exact, central, or both.
         #[arg(long, value_delimiter = ',', value_enum, default_value = "exact,central")]
         derivatives: Vec<DerivArg>,
+        /// The actor's passes in the rollout (`apg.actor_backend`): native, candle, or both.
+        #[arg(long, value_delimiter = ',', value_enum, default_value = "native,candle")]
+        actor: Vec<ActorArg>,
         /// States the Jacobian timing runs over.
         #[arg(long, default_value_t = 2000)]
         states: usize,
@@ -102,6 +105,12 @@ pub(super) enum DerivArg {
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
+pub(super) enum ActorArg {
+    Native,
+    Candle,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
 pub(super) enum DeviceArg {
     Cpu,
     Cuda,
@@ -135,7 +144,7 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             let spec = crate::bench::sac::SacBenchSpec { batches: batch, threads, hidden, precisions, updates };
             crate::bench::sac::bench_sac(&spec, &dev, json, &mut lock)
         }
-        BenchCmd::Apg { cfg, threads, updates, derivatives, states, json } => {
+        BenchCmd::Apg { cfg, threads, updates, derivatives, actor, states, json } => {
             use crate::bench::apg::{ApgBenchSpec, Derivatives};
             if let Some(t) = threads.iter().find(|&&t| t == 0 || t > crate::device::cores()) {
                 return Err(ConfigError::new("--threads", format!("{t}: must be in 1..={} (the cores here)", crate::device::cores())).into());
@@ -151,7 +160,14 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
                     DerivArg::Central => Derivatives::Central,
                 })
                 .collect();
-            crate::bench::apg::bench_apg(&c, &ApgBenchSpec { threads, updates, derivatives, states }, json, &mut lock)
+            let actors = actor
+                .into_iter()
+                .map(|a| match a {
+                    ActorArg::Native => crate::config::ApgActorBackend::Native,
+                    ActorArg::Candle => crate::config::ApgActorBackend::Candle,
+                })
+                .collect();
+            crate::bench::apg::bench_apg(&c, &ApgBenchSpec { threads, updates, derivatives, actors, states }, json, &mut lock)
         }
         BenchCmd::Train { cfg, grid, seeds, final_error, success, max_wall, out, full } => {
             use crate::bench::train::{self, Axis, StudySpec};

@@ -3,6 +3,18 @@ use serde::{Deserialize, Serialize};
 
 use super::{check_layers, require, Activation, Bound, SacConfig};
 
+/// What computes the actor's passes inside an APG rollout (`apg.actor_backend`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ApgActorBackend {
+    /// `nn::native`: plain f32 passes over fixed blocks of pairs (`apg::native`), each block's
+    /// rollout and backward pass on one thread; the same bits for any thread count.
+    Native,
+    /// candle's `Mlp`, one pass over all pairs per step (the reference; the arithmetic of the
+    /// runs made before the native path).
+    Candle,
+}
+
 /// Analytic policy gradients (`train.algorithm = "apg"`): each iteration rolls the deterministic
 /// actor out from `train.num_envs` fresh start/target pairs for `horizon` steps on the f64
 /// reference physics, backpropagates the mean reward (the task's reward, `task.reward` and its
@@ -57,6 +69,9 @@ pub struct ApgConfig {
     /// Compute with stock candle ops only (the path non-CPU devices take), even on the CPU,
     /// instead of the fused CPU kernels. For testing that path; slower.
     pub generic_kernels: bool,
+    /// The actor's passes in the rollout: `native` (default: faster, the same result for any
+    /// thread count) or `candle` (the reference; different f32 sums, so a different run).
+    pub actor_backend: ApgActorBackend,
 }
 
 impl Default for ApgConfig {
@@ -80,6 +95,7 @@ impl Default for ApgConfig {
             adam_beta2: sac.adam_beta2,
             adam_eps: sac.adam_eps,
             generic_kernels: sac.generic_kernels,
+            actor_backend: ApgActorBackend::Native,
         }
     }
 }

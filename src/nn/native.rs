@@ -35,6 +35,8 @@ pub struct NativeMlp {
     /// `weight[l]` transposed, `[fan_out, fan_in]`: contiguous rows for the narrow products.
     weight_t: Vec<Vec<f32>>,
     bias: Vec<Vec<f32>>,
+    /// `weight_t[0]` with its rows padded to 16 (a first layer of at most 16 inputs).
+    weight_t16: Vec<f32>,
 }
 
 /// What the forward passes of one block of `rows` rows keep for the backward passes: every
@@ -45,6 +47,7 @@ pub struct NativeTape {
     rows: usize,
     out_cols: usize,
     passes: usize,
+    max_passes: usize,
     /// `inputs[l]`: `passes x rows x fan_in(l)`.
     inputs: Vec<Vec<f32>>,
     /// `dz[l]`: `passes x rows x width(l)`, `width = fan_out` (`out_cols` for the last layer).
@@ -52,17 +55,26 @@ pub struct NativeTape {
 }
 
 impl NativeTape {
-    /// Empty the tape for passes over `rows` rows keeping `out_cols` outputs; its buffers are
-    /// kept (no allocation once they have grown).
-    pub fn reset(&mut self, net: &NativeMlp, rows: usize, out_cols: usize) {
+    /// Empty the tape for up to `max_passes` passes over `rows` rows keeping `out_cols`
+    /// outputs. Its buffers are kept and only grow (their old values are never read: every
+    /// pass writes its slices before they are used), so a reused tape allocates nothing.
+    pub fn reset(&mut self, net: &NativeMlp, rows: usize, out_cols: usize, max_passes: usize) {
         let layers = net.sizes.len() - 1;
         self.rows = rows;
         self.out_cols = out_cols;
         self.passes = 0;
+        self.max_passes = max_passes;
         self.inputs.resize_with(layers, Vec::new);
         self.dz.resize_with(layers, Vec::new);
-        for v in self.inputs.iter_mut().chain(self.dz.iter_mut()) {
-            v.clear();
+        for l in 0..layers {
+            let width = if l + 1 == layers { out_cols } else { net.sizes[l + 1] };
+            let (ni, nz) = (max_passes * rows * net.sizes[l], max_passes * rows * width);
+            if self.inputs[l].len() < ni {
+                self.inputs[l].resize(ni, 0.0);
+            }
+            if self.dz[l].len() < nz {
+                self.dz[l].resize(nz, 0.0);
+            }
         }
     }
 
@@ -132,13 +144,93 @@ simd_kernel! {
 }
 
 simd_kernel! {
-    /// `dx[r, i] = dz[r, :] . w[i, :]` (`dz: [rows, n]`, `w: [k, n]`): the input gradient of a
-    /// narrow first layer.
-    fn narrow_in_backward(dz: &[f32], w: &[f32], rows: usize, k: usize, n: usize, dx: &mut [f32]) {
+    /// `out += x W` for `x: [rows, k]` and `W: [k, n]`, both row-major: tiles of 4 rows x 16
+    /// columns held in eight vector registers over the whole k loop (W's 16 columns of a row
+    /// loaded once per 4 rows), the tails one row or one column at a time. No packing: the
+    /// weights are read in place (they stay in the L2 cache over a rollout), which is what
+    /// makes short products (16 rows) cheaper than `gemm`'s.
+    fn tile_matmul(x: &[f32], w: &[f32], rows: usize, k: usize, n: usize, out: &mut [f32]) {
+        const C: usize = 16;
+        const RB: usize = 4;
+        assert!(x.len() >= rows * k && w.len() >= k * n && out.len() >= rows * n);
+        let mut j0 = 0;
+        while j0 + C <= n {
+            let mut r0 = 0;
+            while r0 + RB <= rows {
+                let xs: [&[f32]; RB] = std::array::from_fn(|i| &x[(r0 + i) * k..(r0 + i + 1) * k]);
+                let mut acc = [[0f32; C]; RB];
+                for (i, a) in acc.iter_mut().enumerate() {
+                    a.copy_from_slice(&out[(r0 + i) * n + j0..(r0 + i) * n + j0 + C]);
+                }
+                for (kk, wrow) in w.chunks_exact(n).take(k).enumerate() {
+                    let wr: &[f32; C] = wrow[j0..j0 + C].try_into().unwrap();
+                    for i in 0..RB {
+                        let xv = xs[i][kk];
+                        for t in 0..C {
+                            acc[i][t] = xv.mul_add(wr[t], acc[i][t]);
+                        }
+                    }
+                }
+                for (i, a) in acc.iter().enumerate() {
+                    out[(r0 + i) * n + j0..(r0 + i) * n + j0 + C].copy_from_slice(a);
+                }
+                r0 += RB;
+            }
+            for r in r0..rows {
+                let xr = &x[r * k..(r + 1) * k];
+                let mut acc = [0f32; C];
+                acc.copy_from_slice(&out[r * n + j0..r * n + j0 + C]);
+                for (kk, wrow) in w.chunks_exact(n).take(k).enumerate() {
+                    let wr: &[f32; C] = wrow[j0..j0 + C].try_into().unwrap();
+                    for t in 0..C {
+                        acc[t] = xr[kk].mul_add(wr[t], acc[t]);
+                    }
+                }
+                out[r * n + j0..r * n + j0 + C].copy_from_slice(&acc);
+            }
+            j0 += C;
+        }
         for r in 0..rows {
-            let dr = &dz[r * n..(r + 1) * n];
-            for i in 0..k {
-                dx[r * k + i] = dot(dr, &w[i * n..(i + 1) * n]);
+            for j in j0..n {
+                let mut a = out[r * n + j];
+                for kk in 0..k {
+                    a = x[r * k + kk].mul_add(w[kk * n + j], a);
+                }
+                out[r * n + j] = a;
+            }
+        }
+    }
+}
+
+simd_kernel! {
+    /// `dx[r, :k] = sum_j d[r, j] wt16[j, :]` for a narrow input (`k <= 16`; `wt16: [n, 16]`,
+    /// the weight transposed and padded to 16 columns): four independent accumulators of 16
+    /// lanes over j, so the loop is not one chain of dependent FMAs.
+    fn narrow_in_backward16(d: &[f32], wt16: &[f32], rows: usize, k: usize, n: usize, dx: &mut [f32]) {
+        const L: usize = 16;
+        const Q: usize = 4;
+        for r in 0..rows {
+            let dr = &d[r * n..(r + 1) * n];
+            let mut acc = [[0f32; L]; Q];
+            let mut j = 0;
+            while j + Q <= n {
+                for q in 0..Q {
+                    let g = dr[j + q];
+                    let wr: &[f32; L] = wt16[(j + q) * L..(j + q + 1) * L].try_into().unwrap();
+                    for t in 0..L {
+                        acc[q][t] = g.mul_add(wr[t], acc[q][t]);
+                    }
+                }
+                j += Q;
+            }
+            for jj in j..n {
+                let wr: &[f32; L] = wt16[jj * L..(jj + 1) * L].try_into().unwrap();
+                for t in 0..L {
+                    acc[0][t] = dr[jj].mul_add(wr[t], acc[0][t]);
+                }
+            }
+            for t in 0..k {
+                dx[r * k + t] = (acc[0][t] + acc[1][t]) + (acc[2][t] + acc[3][t]);
             }
         }
     }
@@ -257,7 +349,15 @@ impl NativeMlp {
             weight_t.push(wt);
             bias.push(d.bias.flatten_all()?.to_vec1::<f32>()?);
         }
-        Ok(Self { sizes, activation: mlp.activation(), weight, weight_t, bias })
+        let (fan_in, fan_out) = (sizes[0], sizes[1]);
+        let mut weight_t16 = Vec::new();
+        if fan_in <= 16 {
+            weight_t16 = vec![0f32; fan_out * 16];
+            for j in 0..fan_out {
+                weight_t16[j * 16..j * 16 + fan_in].copy_from_slice(&weight_t[0][j * fan_in..(j + 1) * fan_in]);
+            }
+        }
+        Ok(Self { sizes, activation: mlp.activation(), weight, weight_t, bias, weight_t16 })
     }
 
     /// `[in, hidden.., out]`.
@@ -276,8 +376,10 @@ impl NativeMlp {
         let n_in = self.sizes[0];
         assert!(out_cols <= self.sizes[layers], "{out_cols} outputs of {}", self.sizes[layers]);
         assert!(tape.rows == rows && tape.out_cols == out_cols && tape.inputs.len() == layers, "tape not reset for this pass");
+        assert!(tape.passes < tape.max_passes, "the tape holds {} passes", tape.max_passes);
         assert!(x.len() >= rows * n_in && out.len() >= rows * out_cols, "forward: short input or output");
-        tape.inputs[0].extend_from_slice(&x[..rows * n_in]);
+        let p = tape.passes;
+        tape.inputs[0][p * rows * n_in..(p + 1) * rows * n_in].copy_from_slice(&x[..rows * n_in]);
         for l in 0..layers {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let last = l + 1 == layers;
@@ -297,10 +399,7 @@ impl NativeMlp {
                 }
                 break;
             }
-            let next = &mut upper[0];
-            let at = next.len();
-            next.resize(at + rows * fan_out, 0.0);
-            let y = &mut next[at..];
+            let y = &mut upper[0][p * rows * fan_out..(p + 1) * rows * fan_out];
             let act = self.activation;
             if l == 0 && fan_in <= NARROW {
                 narrow_in_forward(input, &self.weight[l], &self.bias[l], rows, fan_in, fan_out, Some(act), y);
@@ -308,7 +407,7 @@ impl NativeMlp {
                 for r in 0..rows {
                     y[r * fan_out..(r + 1) * fan_out].copy_from_slice(&self.bias[l]);
                 }
-                gemm_into(rows, fan_out, fan_in, y, true, input, fan_in, 1, &self.weight[l], fan_out, 1);
+                tile_matmul(input, &self.weight[l], rows, fan_in, fan_out, y);
                 activate_inplace(y, act);
             }
         }
@@ -325,12 +424,6 @@ impl NativeMlp {
         assert!(pass < tape.passes, "pass {pass} of {} recorded", tape.passes);
         assert!(d_out.len() >= rows * out_cols && d_in.len() >= rows * self.sizes[0], "backward: short gradient");
         let width = |l: usize| if l + 1 == layers { out_cols } else { self.sizes[l + 1] };
-        for l in 0..layers {
-            let need = tape.passes * rows * width(l);
-            if tape.dz[l].len() < need {
-                tape.dz[l].resize(need, 0.0);
-            }
-        }
         let at = |l: usize| pass * rows * width(l)..(pass + 1) * rows * width(l);
         tape.dz[layers - 1][at(layers - 1)].copy_from_slice(&d_out[..rows * out_cols]);
         let NativeTape { inputs, dz, .. } = tape;
@@ -343,10 +436,17 @@ impl NativeMlp {
             let dx: &mut [f32] = if l == 0 { &mut d_in[..rows * fan_in] } else { &mut below[l - 1][pass * rows * fan_in..(pass + 1) * rows * fan_in] };
             if l + 1 == layers && w <= NARROW {
                 narrow_out_backward(g, &self.weight_t[l][..w * fan_in], rows, fan_in, w, dx);
+            } else if l == 0 && fan_in <= 16 {
+                narrow_in_backward16(g, &self.weight_t16, rows, fan_in, fan_out, dx);
             } else if l == 0 && fan_in <= NARROW {
-                narrow_in_backward(g, &self.weight[l], rows, fan_in, fan_out, dx);
+                // dx[r, :] = sum_j dz[r, j] W^T[j, :]: the head's loop on W^T's short rows.
+                narrow_out_backward(g, &self.weight_t[l], rows, fan_in, fan_out, dx);
+            } else if w == fan_out {
+                // dx = dz W^T, W^T row-major `[fan_out, fan_in]`.
+                dx.fill(0.0);
+                tile_matmul(g, &self.weight_t[l], rows, fan_out, fan_in, dx);
             } else {
-                // rhs(j, i) = W[i, j]: W^T by strides.
+                // A wide head's first `w` columns: rhs(j, i) = W[i, j], W^T by strides.
                 gemm_into(rows, fan_in, w, dx, false, g, w, 1, &self.weight[l], 1, fan_out);
             }
             if l > 0 {

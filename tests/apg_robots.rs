@@ -118,13 +118,19 @@ fn metrics_without_timing(p: &Path) -> Vec<Vec<String>> {
 
 /// `tests/train.rs`'s kill-and-resume for APG on the spatial 4-cable robot: a run killed after
 /// its second checkpoint and resumed ends with the uninterrupted run's policy, learner file,
-/// metrics and evaluation, bit for bit.
+/// metrics and evaluation, bit for bit; with either actor backend (`apg.actor_backend`).
 #[test]
 fn apg_on_a_spatial_robot_resumes_bit_exactly_after_sigkill() {
-    let root = std::env::temp_dir().join(format!("cspr-test-apg3d-{}", std::process::id()));
+    for backend in ["candle", "native"] {
+        resumes_bit_exactly(backend);
+    }
+}
+
+fn resumes_bit_exactly(backend: &str) {
+    let root = std::env::temp_dir().join(format!("cspr-test-apg3d-{backend}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
-    let sets = [
+    let sets: [&str; 14] = [
         "train.num_envs=16",
         "apg.horizon=50",
         "apg.tail_envs=8",
@@ -138,6 +144,7 @@ fn apg_on_a_spatial_robot_resumes_bit_exactly_after_sigkill() {
         "eval.episodes=4",
         "task.episode_steps=200",
         "train.threads=2",
+        &format!("apg.actor_backend=\"{backend}\""),
     ];
     let out = train_cmd(&a, &sets).output().unwrap();
     assert!(out.status.success(), "reference run failed: {}", String::from_utf8_lossy(&out.stderr));

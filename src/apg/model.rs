@@ -39,6 +39,20 @@ pub trait Model: Sync {
     fn step_jacobian(&self, s: &Self::State, u: &[f64]) -> (Self::State, StepInfo, StepJacobian);
     /// One step and its Jacobians by central differences of half-width `h` (for comparison).
     fn step_jacobian_fd(&self, s: &Self::State, u: &[f64], h: f64) -> (Self::State, StepInfo, StepJacobian);
+    /// [`Model::step_jacobian`] with the Jacobians written into `out`: `dx`, `du`, `rx`, `ru`
+    /// one after the other, row-major (`state_dim (state_dim + act_dim + 1) + act_dim` values),
+    /// so the rollout's hot loop allocates nothing where a model can avoid it.
+    fn step_jacobian_into(&self, s: &Self::State, u: &[f64], out: &mut [f64]) -> (Self::State, StepInfo) {
+        let (next, info, j) = self.step_jacobian(s, u);
+        let (dx, rest) = out.split_at_mut(j.dx.len());
+        let (du, rest) = rest.split_at_mut(j.du.len());
+        let (rx, ru) = rest.split_at_mut(j.rx.len());
+        dx.copy_from_slice(&j.dx);
+        du.copy_from_slice(&j.du);
+        rx.copy_from_slice(&j.rx);
+        ru.copy_from_slice(&j.ru);
+        (next, info)
+    }
 }
 
 impl Model for Params {
@@ -73,6 +87,22 @@ impl Model for Params {
         let d = step_derivatives_fd(s, [u[0], u[1]], self, h);
         let r = d.result;
         (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }, (&d).into())
+    }
+    fn step_jacobian_into(&self, s: &EnvState, u: &[f64], out: &mut [f64]) -> (EnvState, StepInfo) {
+        let d = step_derivatives(s, [u[0], u[1]], self);
+        let (ns, na) = (STATE_DIM, ACT_DIM);
+        for (i, row) in d.dnext_dstate.iter().enumerate() {
+            out[i * ns..(i + 1) * ns].copy_from_slice(row);
+        }
+        let du = ns * ns;
+        for (i, row) in d.dnext_daction.iter().enumerate() {
+            out[du + i * na..du + (i + 1) * na].copy_from_slice(row);
+        }
+        let rx = du + ns * na;
+        out[rx..rx + ns].copy_from_slice(&d.dreward_dstate);
+        out[rx + ns..rx + ns + na].copy_from_slice(&d.dreward_daction);
+        let r = d.result;
+        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action })
     }
 }
 

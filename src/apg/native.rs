@@ -16,7 +16,6 @@ use rayon::prelude::*;
 
 use super::{global_norm, step_weight, Model, RolloutStats};
 use crate::config::ApgConfig;
-use crate::env::jacobian::StepJacobian;
 use crate::nn::native::{add_grads, to_mlp_grads, NativeMlp, NativeTape};
 use crate::nn::MlpGrads;
 use crate::sac::Actor;
@@ -145,10 +144,9 @@ impl Block {
                 if !alive[r] {
                     continue;
                 }
-                let (next, info, jac) = model.step_jacobian(&states[r], &acts[r * na..(r + 1) * na]);
-                states[r] = next;
                 let at = (t * rows + r) * jl;
-                store_jacobian(&jac, &mut self.jac[at..at + jl]);
+                let (next, info) = model.step_jacobian_into(&states[r], &acts[r * na..(r + 1) * na], &mut self.jac[at..at + jl]);
+                states[r] = next;
                 self.live[t * rows + r] = true;
                 let wt = weight * pair_weights[r];
                 let s = &mut self.sums;
@@ -224,14 +222,4 @@ impl Block {
         }
         net.param_grads(&self.tape)
     }
-}
-
-fn store_jacobian(j: &StepJacobian, out: &mut [f64]) {
-    let (dx, rest) = out.split_at_mut(j.dx.len());
-    let (du, rest) = rest.split_at_mut(j.du.len());
-    let (rx, ru) = rest.split_at_mut(j.rx.len());
-    dx.copy_from_slice(&j.dx);
-    du.copy_from_slice(&j.du);
-    rx.copy_from_slice(&j.rx);
-    ru.copy_from_slice(&j.ru);
 }

@@ -159,3 +159,124 @@ impl BatchedEnv for CpuEnv {
         Ok(())
     }
 }
+
+// ---- The K-step schedule of the actor inside the rollout (issue 30 item 3), on the host ----
+//
+// `env/gpu/actor.rs` runs K steps with the actor on the device; this is the same schedule with
+// the actor on the host, one `BatchedEnv::step` per step, on any backend: the reference the
+// device path is held to (tests/device_actor.rs) and the trainer's host path. The exploration
+// noise is the counter RNG's, so both draw the same.
+
+/// The transitions of K steps of N environments, step-major (`[K][N][..]`), as the replay ring
+/// stores them: the next observation of an episode that ended is its real last one.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Transitions {
+    pub envs: usize,
+    pub steps: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// `[K][N][obs_dim]`: the observation the action was taken at.
+    pub obs: Vec<f32>,
+    /// `[K][N][act_dim]` in [-1, 1].
+    pub action: Vec<f32>,
+    /// `[K][N]`.
+    pub reward: Vec<f32>,
+    /// `[K][N]`: distance to the target after the step.
+    pub error: Vec<f32>,
+    /// `[K][N][obs_dim]`: after the step (before an auto-reset).
+    pub next_obs: Vec<f32>,
+    /// `[K][N]`: FLAG_* bits of the step.
+    pub flags: Vec<u32>,
+    /// `[N][obs_dim]`: every environment's observation after the K steps (auto-resets applied):
+    /// where the next block starts.
+    pub last_obs: Vec<f32>,
+}
+
+impl Transitions {
+    /// Empty, sized for `steps` steps of `envs` environments.
+    pub fn zeroed(envs: usize, steps: usize, obs_dim: usize, act_dim: usize) -> Self {
+        let m = envs * steps;
+        Self {
+            envs,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: vec![0.0; m * obs_dim],
+            action: vec![0.0; m * act_dim],
+            reward: vec![0.0; m],
+            error: vec![0.0; m],
+            next_obs: vec![0.0; m * obs_dim],
+            flags: vec![0; m],
+            last_obs: vec![0.0; envs * obs_dim],
+        }
+    }
+}
+
+/// Uniform in [0, 1) in f32 from a 32-bit draw (the top 24 bits: rng.wgsl `unit_from_u32`).
+fn unit_f32(x: u32) -> f32 {
+    (x >> 8) as f32 * (1.0 / 16_777_216.0)
+}
+
+/// Standard normal exploration noise of environment `env` at step counter `step`: `act_dim`
+/// values, Box-Muller pairs from draws (2j, 2j + 1) of `rng::draw_u32(seed, env, step, .)`, in
+/// f32 (shaders/actor.wgsl `actor_noise`, the same operations; the device's `log`, `cos` and
+/// `sin` may differ from the host's in the last bits).
+pub fn actor_noise(seed: u64, env: u32, step: u32, out: &mut [f32]) {
+    for (j, pair) in out.chunks_mut(2).enumerate() {
+        let u1 = unit_f32(rng::draw_u32(seed, env, step, 2 * j as u32));
+        let u2 = unit_f32(rng::draw_u32(seed, env, step, 2 * j as u32 + 1));
+        let r = (-2.0f32 * (1.0f32 - u1).ln()).sqrt();
+        let th = 6.283_185_5f32 * u2;
+        pair[0] = r * th.cos();
+        if let Some(second) = pair.get_mut(1) {
+            *second = r * th.sin();
+        }
+    }
+}
+
+/// The noise of every environment at step counter `step`: `[n][act_dim]`.
+pub fn actor_noise_batch(seed: u64, step: u32, n: usize, act_dim: usize) -> Vec<f32> {
+    let mut eps = vec![0.0f32; n * act_dim];
+    for (i, row) in eps.chunks_mut(act_dim).enumerate() {
+        actor_noise(seed, i as u32, step, row);
+    }
+    eps
+}
+
+/// `steps` steps of `env` from the observations `obs` (`[N][obs_dim]`, the env's current ones),
+/// the actions of step t from `policy(obs, t)`; the transitions, `obs` left at the last ones.
+pub fn rollout_host(
+    env: &mut dyn BatchedEnv,
+    obs: &mut Vec<f32>,
+    steps: usize,
+    policy: &mut dyn FnMut(&[f32], usize) -> Result<Vec<f32>>,
+) -> Result<Transitions> {
+    let (n, od, ad) = (env.num_envs(), env.obs_dim(), env.act_dim());
+    if obs.len() != n * od {
+        bail!("rollout_host: {} observations for {n} environments x {od}", obs.len());
+    }
+    let mut tr = Transitions::zeroed(n, steps, od, ad);
+    for t in 0..steps {
+        let actions = policy(obs, t)?;
+        if actions.len() != n * ad {
+            bail!("rollout_host: the policy gave {} actions for {n} environments x {ad}", actions.len());
+        }
+        let out = env.step(Input::Actions(&actions))?;
+        let (ro, ra, r1) = (t * n * od..(t + 1) * n * od, t * n * ad..(t + 1) * n * ad, t * n..(t + 1) * n);
+        tr.obs[ro.clone()].copy_from_slice(obs);
+        tr.action[ra].copy_from_slice(&actions);
+        tr.reward[r1.clone()].copy_from_slice(&out.reward);
+        tr.error[r1.clone()].copy_from_slice(&out.error);
+        tr.flags[r1].copy_from_slice(&out.flags);
+        let next = &mut tr.next_obs[ro];
+        next.copy_from_slice(&out.obs);
+        for i in 0..n {
+            if out.done(i) {
+                next[i * od..(i + 1) * od].copy_from_slice(&out.final_obs[i * od..(i + 1) * od]);
+            }
+        }
+        obs.copy_from_slice(&out.obs);
+    }
+    tr.last_obs.copy_from_slice(obs);
+    Ok(tr)
+}

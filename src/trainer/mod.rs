@@ -16,7 +16,7 @@ mod state;
 use run_loop::{interval_row, load_trainer_state, resume_newest, resume_record, run_loop, save_run_checkpoint, start_run_dir};
 use run_loop::{Evaluation, LoopParts, TrainLoop};
 
-pub use run_loop::{refuse_existing_run, StoppedBy};
+pub use run_loop::{device_actor_weights, host_policy, refuse_existing_run, StoppedBy};
 pub use state::StageTimes;
 
 use crate::config::{Algorithm, Config};

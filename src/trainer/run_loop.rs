@@ -6,6 +6,7 @@ use super::provenance::{Provenance, RunRecord};
 use super::state::{StageTimes, TrainerState};
 use super::{checkpoint, Progress, RunSummary, BEST_POLICY, KEEP_CHECKPOINTS};
 use crate::config::Config;
+use crate::env::gpu::actor::{ActorWeights, Noise};
 use crate::env::{self, BatchedEnv};
 use crate::eval::{self, Driver, EvalReport, EvalSet};
 use crate::io::write_atomic;
@@ -68,6 +69,39 @@ impl Evaluation {
             st.best = Some((score, st.env_steps));
         }
         Ok(best)
+    }
+}
+
+/// The device actor's copy of `actor` (`env::gpu::actor`): its f32 parameters, written to the
+/// device once per policy update by `GpuEnv::set_actor`.
+pub fn device_actor_weights(actor: &Actor) -> Result<ActorWeights> {
+    let mlp = actor.mlp();
+    let params = mlp.params();
+    let mut layers = Vec::with_capacity(params.len() / 2);
+    for pair in params.chunks_exact(2) {
+        let flat = |t: &candle_core::Tensor| -> Result<Vec<f32>> { Ok(t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?) };
+        layers.push((flat(&pair[0])?, flat(&pair[1])?));
+    }
+    ActorWeights::new(&mlp.sizes(), mlp.activation(), (actor.log_std_min, actor.log_std_max), layers)
+}
+
+/// The host's actor for `env::cpu::rollout_host`: the candle `actor` on `device` at step t of a
+/// block, sampled with the counter-RNG noise of `noise` at step counter `noise.step0 + t`
+/// (`explore`), else its deterministic action (tanh of the mean, in f32): the same schedule
+/// as the device actor's.
+pub fn host_policy<'a>(actor: &'a Actor, device: &'a Device, explore: bool, noise: Noise) -> impl FnMut(&[f32], usize) -> Result<Vec<f32>> + 'a {
+    move |obs: &[f32], t: usize| {
+        let (od, ad) = (actor.obs_dim(), actor.act_dim());
+        let n = obs.len() / od;
+        let o = candle_core::Tensor::from_slice(obs, (n, od), device)?;
+        let a = if explore {
+            let eps = env::cpu::actor_noise_batch(noise.seed, noise.step0.wrapping_add(t as u32), n, ad);
+            let eps = candle_core::Tensor::from_vec(eps, (n, ad), device)?;
+            actor.distribution(&o)?.rsample(&eps)?.action
+        } else {
+            actor.deterministic(&o)?
+        };
+        Ok(a.flatten_all()?.to_vec1::<f32>()?)
     }
 }
 

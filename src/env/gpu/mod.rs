@@ -19,6 +19,7 @@
 //! and the rows through a staging buffer, one `copy_buffer_to_buffer` each way, in the step's
 //! single submission. Nothing is allocated per step (`queue.write_buffer` would allocate a
 //! staging buffer per call).
+pub mod actor;
 pub mod layout;
 pub mod program;
 mod resources;
@@ -128,6 +129,7 @@ pub struct GpuEnv {
     _starts_buf: wgpu::Buffer,
     bind_group: wgpu::BindGroup,
     module: wgpu::ShaderModule,
+    bind_group_layout: wgpu::BindGroupLayout,
     pipeline_layout: wgpu::PipelineLayout,
     pipelines: HashMap<(Kernel, Specialisation), wgpu::ComputePipeline>,
     out: StepOutput,
@@ -135,6 +137,8 @@ pub struct GpuEnv {
     record_tension: bool,
     /// REFERENCE of the PD pipeline for the ControlConfig of the last `step_pd`.
     pd_reference: u32,
+    /// The actor on the device (`actor.rs`), once weights were uploaded.
+    actor: Option<actor::DeviceActor>,
 }
 
 impl GpuEnv {
@@ -180,7 +184,7 @@ impl GpuEnv {
         let dev = &ctx.device;
         let mapped = ctx.mappable_primary;
 
-        let Resources { params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout } =
+        let Resources { params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, bind_group_layout, pipeline_layout } =
             ctx.validated("creating the gpu env buffers and pipeline layout", || create_resources(dev, layout, n, mapped))?;
         let source = program::shader_source(opts.extra_wgsl);
         let module = ctx.validated("compiling shaders/{rng,physics,control,step}.wgsl", || {
@@ -207,12 +211,14 @@ impl GpuEnv {
             _starts_buf: starts_buf,
             bind_group,
             module,
+            bind_group_layout,
             pipeline_layout,
             pipelines: HashMap::new(),
             out,
             seed: 0,
             record_tension: false,
             pd_reference: program::reference_constant(cfg.control.reference),
+            actor: None,
         };
         env.reset(0)?;
         Ok(env)

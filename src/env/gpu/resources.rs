@@ -12,6 +12,8 @@ pub(super) struct Resources {
     pub readback: Option<wgpu::Buffer>,
     pub starts_buf: wgpu::Buffer,
     pub bind_group: wgpu::BindGroup,
+    /// Group 0's layout (the actor's pipelines add their own group 1: `actor.rs`).
+    pub bind_group_layout: wgpu::BindGroupLayout,
     pub pipeline_layout: wgpu::PipelineLayout,
 }
 
@@ -125,5 +127,5 @@ pub(super) fn create_resources(dev: &wgpu::Device, layout: IoLayout, n: u64, map
         bind_group_layouts: &[Some(&bgl)],
         immediate_size: 0,
     });
-    Resources { params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, pipeline_layout }
+    Resources { params_buf, input_buf, upload, io_buf, readback, starts_buf, bind_group, bind_group_layout: bgl, pipeline_layout }
 }

@@ -5,13 +5,16 @@
 // in one copy. Its own module (src/env/gpu/actor.rs): the env program, then a header of the
 // network's sizes as `const`s (a private array needs a constant size), then this file.
 //
-// Header constants (actor.rs `header`): A_H14, A_H24: hidden widths / 4 (padded with zero
-// units); A_TANH: the hidden activation is tanh (else relu); A_W1, A_B1, A_W2, A_B2, A_W3, A_B3:
-// offsets in vec4s of each layer's rows and bias in `weights`. A layer's row j (output unit j)
-// holds its weights over the inputs, padded to whole vec4s, so an invocation reads four inputs'
-// weights per storage access (every storage access is a loop over the SIMD lanes on lavapipe).
-// The paper robot's sizes are fixed: 8 observations (two vec4s), 2 actions, so the head is
-// one vec4 (mean0, mean1, log_std0, log_std1).
+// Header (actor.rs `Shape::header`): A_H14, A_H24: hidden widths / 4 (padded with zero units);
+// A_TANH: the hidden activation is tanh (else relu); the weights as uniform arrays of 4096
+// vec4s (64 KiB, a binding's limit on lavapipe): `w_small` holds layer 1's rows and bias (A_W1,
+// A_B1), layer 2's bias (A_B2), layer 3's rows and bias (A_W3, A_B3); `w_l2_<c>` hold layer 2's
+// rows, a whole block of four rows each, and the header's `actor_layer2` runs the blocks of each
+// binding in turn. A layer's row j (output unit j) holds its weights over the inputs, padded to
+// whole vec4s. Uniform, not storage: lavapipe loads a storage vec4 lane by lane in a loop, and
+// a [128, 64] actor ran 11x faster from uniform buffers (1.1e5 against 1.0e4 env-steps/s,
+// 1024 envs). The paper robot's sizes are fixed: 8 observations (two vec4s), 2 actions, so the
+// head is one vec4 (mean0, mean1, log_std0, log_std1).
 
 // Whether the actor explores (samples) or acts deterministically (tanh of the mean): a
 // pipeline constant, never a uniform branch.
@@ -33,10 +36,14 @@ struct ActorParams {
 
 // One per step of a block, bound at a dynamic offset.
 @group(1) @binding(0) var<uniform> aprm: ActorParams;
-@group(1) @binding(1) var<storage, read> weights: array<vec4f>;
 // [K][n] transitions of 6 vec4s (obs.lo, obs.hi, (action, reward, error), next.lo, next.hi,
-// (flags as a float, 0, 0, 0): exact, and no denormal a device could flush), then [n] observations after the block (2 vec4s).
-@group(1) @binding(2) var<storage, read_write> transitions: array<vec4f>;
+// (flags as a float, 0, 0, 0): exact, and no denormal a device could flush), then [n]
+// observations after the block (2 vec4s).
+@group(1) @binding(1) var<storage, read_write> transitions: array<vec4f>;
+// Bindings 2 and up: the weights (the header).
+
+var<private> h1: array<vec4f, A_H14>;
+var<private> h2: array<vec4f, A_H24>;
 
 const TRANSITION_VEC4S: u32 = 6u;
 
@@ -60,45 +67,29 @@ fn actor_noise(env: u32, step: u32) -> vec2f {
 }
 
 // `[mean | unclamped log_std]` of the actor at observation `o` (sac/actor.rs `head`).
-var<private> h1: array<vec4f, A_H14>;
-var<private> h2: array<vec4f, A_H24>;
-
 fn actor_head(o: Obs) -> vec4f {
     for (var j4 = 0u; j4 < A_H14; j4 = j4 + 1u) {
         let r = A_W1 + j4 * 8u;
         let acc = vec4f(
-            dot(weights[r], o.lo) + dot(weights[r + 1u], o.hi),
-            dot(weights[r + 2u], o.lo) + dot(weights[r + 3u], o.hi),
-            dot(weights[r + 4u], o.lo) + dot(weights[r + 5u], o.hi),
-            dot(weights[r + 6u], o.lo) + dot(weights[r + 7u], o.hi),
+            dot(w_small[r], o.lo) + dot(w_small[r + 1u], o.hi),
+            dot(w_small[r + 2u], o.lo) + dot(w_small[r + 3u], o.hi),
+            dot(w_small[r + 4u], o.lo) + dot(w_small[r + 5u], o.hi),
+            dot(w_small[r + 6u], o.lo) + dot(w_small[r + 7u], o.hi),
         );
-        h1[j4] = hidden_activation(acc + weights[A_B1 + j4]);
+        h1[j4] = hidden_activation(acc + w_small[A_B1 + j4]);
     }
-    for (var j4 = 0u; j4 < A_H24; j4 = j4 + 1u) {
-        let r = A_W2 + j4 * 4u * A_H14;
-        var acc = vec4f(0.0);
-        for (var k4 = 0u; k4 < A_H14; k4 = k4 + 1u) {
-            let x = h1[k4];
-            acc = acc + vec4f(
-                dot(weights[r + k4], x),
-                dot(weights[r + A_H14 + k4], x),
-                dot(weights[r + 2u * A_H14 + k4], x),
-                dot(weights[r + 3u * A_H14 + k4], x),
-            );
-        }
-        h2[j4] = hidden_activation(acc + weights[A_B2 + j4]);
-    }
+    actor_layer2();
     var out = vec4f(0.0);
     for (var k4 = 0u; k4 < A_H24; k4 = k4 + 1u) {
         let x = h2[k4];
         out = out + vec4f(
-            dot(weights[A_W3 + k4], x),
-            dot(weights[A_W3 + A_H24 + k4], x),
-            dot(weights[A_W3 + 2u * A_H24 + k4], x),
-            dot(weights[A_W3 + 3u * A_H24 + k4], x),
+            dot(w_small[A_W3 + k4], x),
+            dot(w_small[A_W3 + A_H24 + k4], x),
+            dot(w_small[A_W3 + 2u * A_H24 + k4], x),
+            dot(w_small[A_W3 + 3u * A_H24 + k4], x),
         );
     }
-    return out + weights[A_B3];
+    return out + w_small[A_B3];
 }
 
 // The action at observation `o` of environment `env` at step counter `step`: tanh(mean), or
@@ -137,10 +128,11 @@ fn actor_forward_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_wo
 // lavapipe, after 16 steps of a [256, 256] actor and 57 of a [128, 128] one, with no error.)
 @compute @workgroup_size(WG)
 fn actor_step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workgroups) nwg: vec3u) {
-    let i = env_index(gid, nwg);
-    if (i >= prm.n) {
-        return;
-    }
+    // Every lane runs the actor (the last env's where the grid overhangs) and only the stores are
+    // guarded: an early return would make the rest divergent control flow, and lavapipe then
+    // loads each weight once per lane instead of once for all.
+    let live = env_index(gid, nwg) < prm.n;
+    let i = min(env_index(gid, nwg), prm.n - 1u);
     let row = states[i];
     var s = unpack_state(row.pv, row.tsk, row.out.xy);
     var c = cables(s.p);
@@ -149,6 +141,14 @@ fn actor_step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workg
     let r = env_step_at(&s, action, &c);
     let next = observation(s.p, s.v, s.a, s.p_d);
     let flags = result_flags(r);
+    var after = next;
+    if (r.terminated || r.truncated) {
+        s = reset_state(i, s.episode + 1u);
+        after = observation(s.p, s.v, s.a, s.p_d);
+    }
+    if (!live) {
+        return;
+    }
     let base = (aprm.slot * prm.n + i) * TRANSITION_VEC4S;
     transitions[base] = o.lo;
     transitions[base + 1u] = o.hi;
@@ -156,11 +156,6 @@ fn actor_step_main(@builtin(global_invocation_id) gid: vec3u, @builtin(num_workg
     transitions[base + 3u] = next.lo;
     transitions[base + 4u] = next.hi;
     transitions[base + 5u] = vec4f(f32(flags), 0.0, 0.0, 0.0);
-    var after = next;
-    if (r.terminated || r.truncated) {
-        s = reset_state(i, s.episode + 1u);
-        after = observation(s.p, s.v, s.a, s.p_d);
-    }
     store_state(i, s, flags, r.reward, r.error);
     let tail = aprm.steps * prm.n * TRANSITION_VEC4S + 2u * i;
     transitions[tail] = after.lo;

@@ -69,7 +69,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 fn the_device_actor_computes_the_candle_actors_head_and_actions() {
     let Some(ctx) = gpu_common::gpu_or_skip("device_actor forward") else { return };
     let noise = Noise { seed: 0xA11CE, step0: 17 };
-    for (activation, hidden) in [(Activation::Relu, vec![256, 256]), (Activation::Tanh, vec![128, 64]), (Activation::Relu, vec![30, 6])] {
+    for (activation, hidden) in [(Activation::Relu, vec![256, 256]), (Activation::Tanh, vec![128, 200]), (Activation::Relu, vec![30, 6])] {
         let mut cfg = paper_config();
         cfg.sac.activation = activation;
         cfg.sac.actor_hidden = hidden.clone();

@@ -19,6 +19,11 @@ pub(super) enum BenchCmd {
         backend: Vec<BackendArg>,
         #[arg(long, value_delimiter = ',', value_enum, default_value = "rk4")]
         integrator: Vec<IntegratorArg>,
+        /// Time the actor paths instead (the paper robot, the config's actor): the kernel alone,
+        /// the per-step path without and with the host actor, the host actor alone, and the
+        /// actor on the device in blocks of this many steps (gpu).
+        #[arg(long)]
+        actor_steps: Option<u32>,
         #[arg(long)]
         json: bool,
     },
@@ -111,11 +116,14 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
     let stdout = std::io::stdout();
     let mut lock = stdout.lock();
     match what {
-        BenchCmd::Env { cfg, envs, steps, backend, integrator, json } => {
+        BenchCmd::Env { cfg, envs, steps, backend, integrator, actor_steps, json } => {
             let (c, _) = cfg.load()?;
+            if actor_steps == Some(0) {
+                return Err(ConfigError::new("--actor-steps", "0: a block has at least one step").into());
+            }
             let b: Vec<Backend> = backend.into_iter().map(Into::into).collect();
             let i: Vec<Integrator> = integrator.into_iter().map(Into::into).collect();
-            crate::bench::env::bench_env(&c, &envs, steps, &b, &i, json, &mut lock)
+            crate::bench::env::bench_env(&c, &envs, steps, &b, &i, actor_steps, json, &mut lock)
         }
         BenchCmd::Sac { batch, updates, threads, hidden, matmul, device, json } => {
             if let Some(t) = threads.iter().find(|&&t| t == 0 || t > crate::device::cores()) {

@@ -93,29 +93,45 @@ impl ActorWeights {
         Shape { h14: self.hidden[0].div_ceil(4) as u32, h24: self.hidden[1].div_ceil(4) as u32, tanh: self.activation == Activation::Tanh }
     }
 
-    /// The weights as the kernel reads them (module doc of actor.wgsl): per layer, row j of
-    /// output unit j over the inputs padded to whole vec4s, then the biases; hidden units padded
-    /// to a multiple of 4 with zero weights and biases (their activation is 0 for relu and tanh,
-    /// and their outgoing weights are zero).
+    /// The weights as the kernel reads them (actor.wgsl's header doc): uniform chunks of
+    /// [`CHUNK_VEC4S`] vec4s, chunk 0 `w_small`, then layer 2's blocks of four rows; per layer,
+    /// row j of output unit j over the inputs padded to whole vec4s. Hidden units are padded to
+    /// a multiple of 4 with zero weights and biases (their activation is 0 for relu and tanh, and
+    /// their outgoing weights are zero).
     fn packed(&self) -> Vec<f32> {
         let sh = self.shape();
-        let ins = [OBS_DIM, 4 * sh.h14 as usize, 4 * sh.h24 as usize];
-        let outs = [4 * sh.h14 as usize, 4 * sh.h24 as usize, 2 * ACT_DIM];
+        let (h1p, h2p) = (4 * sh.h14 as usize, 4 * sh.h24 as usize);
         let real = self.sizes();
-        let mut v = Vec::new();
-        for l in 0..3 {
-            let (w, b) = &self.layers[l];
+        // Row j of layer l over its (padded) inputs, as floats.
+        let row = |l: usize, j: usize, padded_in: usize| -> Vec<f32> {
+            let (w, _) = &self.layers[l];
             let (n_in, n_out) = (real[l], real[l + 1]);
-            for j in 0..outs[l] {
-                for k in 0..ins[l] {
-                    v.push(if j < n_out && k < n_in { w[k * n_out + j] } else { 0.0 });
-                }
-            }
-            v.extend((0..outs[l]).map(|j| if j < n_out { b[j] } else { 0.0 }));
+            (0..padded_in).map(|k| if j < n_out && k < n_in { w[k * n_out + j] } else { 0.0 }).collect()
+        };
+        let bias = |l: usize, padded_out: usize| -> Vec<f32> {
+            let (_, b) = &self.layers[l];
+            (0..padded_out).map(|j| b.get(j).copied().unwrap_or(0.0)).collect()
+        };
+        let chunk = 4 * CHUNK_VEC4S as usize;
+        let mut small: Vec<f32> = (0..h1p).flat_map(|j| row(0, j, OBS_DIM)).collect();
+        small.extend(bias(0, h1p));
+        small.extend(bias(1, h2p));
+        small.extend((0..2 * ACT_DIM).flat_map(|j| row(2, j, h2p)));
+        small.extend(bias(2, 2 * ACT_DIM));
+        small.resize(chunk, 0.0);
+        let mut v = small;
+        let per = sh.blocks_per_chunk() as usize;
+        for c in 0..sh.l2_chunks() as usize {
+            let mut part: Vec<f32> = (c * per..((c + 1) * per).min(sh.h24 as usize)).flat_map(|j4| (4 * j4..4 * j4 + 4).flat_map(|j| row(1, j, h1p))).collect();
+            part.resize(chunk, 0.0);
+            v.extend(part);
         }
         v
     }
 }
+
+/// vec4s of one uniform binding of weights (64 KiB: lavapipe's limit per binding).
+pub const CHUNK_VEC4S: u32 = 4096;
 
 /// What an actor kernel is compiled for: hidden widths in vec4s, the activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -126,21 +142,70 @@ struct Shape {
 }
 
 impl Shape {
-    /// The WGSL header of `actor.wgsl` (its module doc): sizes and offsets as `const`s.
+    /// Layer-2 blocks (four rows) per uniform chunk.
+    fn blocks_per_chunk(self) -> u32 {
+        CHUNK_VEC4S / (4 * self.h14)
+    }
+
+    /// Uniform chunks of layer 2's rows.
+    fn l2_chunks(self) -> u32 {
+        self.h24.div_ceil(self.blocks_per_chunk())
+    }
+
+    /// vec4s of `w_small`: layer 1's rows and bias, layer 2's bias, layer 3's rows and bias.
+    fn small_vec4s(self) -> u32 {
+        8 * self.h14 + self.h14 + self.h24 + 4 * self.h24 + 1
+    }
+
+    /// Checks that the network fits the kernel's bindings.
+    fn check(self, max_uniform_buffers: u32) -> Result<()> {
+        ensure!(4 * self.h14 <= CHUNK_VEC4S && self.small_vec4s() <= CHUNK_VEC4S, "the device actor's hidden layers are too wide (at most about 700 units)");
+        // Group 0's parameters, the step's parameters, the weights.
+        let needed = 2 + 1 + self.l2_chunks();
+        ensure!(needed <= max_uniform_buffers, "the device actor needs {needed} uniform buffers, the adapter allows {max_uniform_buffers}: a smaller actor");
+        Ok(())
+    }
+
+    /// The WGSL header of `actor.wgsl` (its module doc): sizes and offsets as `const`s, the
+    /// weights' bindings, and layer 2 as one loop per binding.
     fn header(self) -> String {
         let (h14, h24) = (self.h14, self.h24);
         let w1 = 0;
-        let b1 = w1 + 4 * h14 * 2;
-        let w2 = b1 + h14;
-        let b2 = w2 + 4 * h24 * h14;
+        let b1 = w1 + 8 * h14;
+        let b2 = b1 + h14;
         let w3 = b2 + h24;
         let b3 = w3 + 4 * h24;
-        format!(
+        let mut h = format!(
             "const A_H14: u32 = {h14}u;\nconst A_H24: u32 = {h24}u;\nconst A_TANH: bool = {};\n\
-             const A_W1: u32 = {w1}u;\nconst A_B1: u32 = {b1}u;\nconst A_W2: u32 = {w2}u;\n\
-             const A_B2: u32 = {b2}u;\nconst A_W3: u32 = {w3}u;\nconst A_B3: u32 = {b3}u;\n",
+             const A_W1: u32 = {w1}u;\nconst A_B1: u32 = {b1}u;\nconst A_B2: u32 = {b2}u;\n\
+             const A_W3: u32 = {w3}u;\nconst A_B3: u32 = {b3}u;\n\
+             @group(1) @binding(2) var<uniform> w_small: array<vec4f, {CHUNK_VEC4S}>;\n",
             self.tanh
-        )
+        );
+        let per = self.blocks_per_chunk();
+        let mut calls = String::new();
+        for c in 0..self.l2_chunks() {
+            let (lo, hi) = (c * per, ((c + 1) * per).min(h24));
+            h.push_str(&format!(
+                "@group(1) @binding({b}) var<uniform> w_l2_{c}: array<vec4f, {CHUNK_VEC4S}>;\n\
+                 fn actor_layer2_{c}() {{\n\
+                 \x20   for (var j4 = {lo}u; j4 < {hi}u; j4 = j4 + 1u) {{\n\
+                 \x20       let r = (j4 - {lo}u) * 4u * A_H14;\n\
+                 \x20       var acc = vec4f(0.0);\n\
+                 \x20       for (var k4 = 0u; k4 < A_H14; k4 = k4 + 1u) {{\n\
+                 \x20           let x = h1[k4];\n\
+                 \x20           acc = acc + vec4f(dot(w_l2_{c}[r + k4], x), dot(w_l2_{c}[r + A_H14 + k4], x), \
+                 dot(w_l2_{c}[r + 2u * A_H14 + k4], x), dot(w_l2_{c}[r + 3u * A_H14 + k4], x));\n\
+                 \x20       }}\n\
+                 \x20       h2[j4] = hidden_activation(acc + w_small[A_B2 + j4]);\n\
+                 \x20   }}\n\
+                 }}\n",
+                b = 3 + c
+            ));
+            calls.push_str(&format!("    actor_layer2_{c}();\n"));
+        }
+        h.push_str(&format!("fn actor_layer2() {{\n{calls}}}\n"));
+        h
     }
 }
 
@@ -204,6 +269,7 @@ impl GpuEnv {
         let shape = w.shape();
         let data = w.packed();
         let ctx = self.ctx.clone();
+        shape.check(ctx.device.limits().max_uniform_buffers_per_shader_stage)?;
         if self.actor.as_ref().is_none_or(|a| a.shape != shape) {
             let a = ctx.validated("building the device actor", || self.build_actor(shape, data.len() as u64 * 4))??;
             self.actor = Some(a);
@@ -244,9 +310,11 @@ impl GpuEnv {
                     },
                     count: None,
                 },
-                entry(1, wgpu::BufferBindingType::Storage { read_only: true }),
-                entry(2, wgpu::BufferBindingType::Storage { read_only: false }),
-            ],
+                entry(1, wgpu::BufferBindingType::Storage { read_only: false }),
+            ]
+            .into_iter()
+            .chain((0..=shape.l2_chunks()).map(|c| entry(2 + c, wgpu::BufferBindingType::Uniform)))
+            .collect::<Vec<_>>(),
         });
         let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some("cspr device actor pipeline layout"),
@@ -254,9 +322,9 @@ impl GpuEnv {
             immediate_size: 0,
         });
         let weights_buf = dev.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("cspr device actor weights"),
+            label: Some("cspr device actor weights (uniform chunks)"),
             size: weight_bytes,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         let align = dev.limits().min_uniform_buffer_offset_alignment as u64;
@@ -310,9 +378,18 @@ impl GpuEnv {
                         size: wgpu::BufferSize::new(std::mem::size_of::<ActorParams>() as u64),
                     }),
                 },
-                wgpu::BindGroupEntry { binding: 1, resource: a.weights_buf.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 2, resource: buf.as_entire_binding() },
-            ],
+                wgpu::BindGroupEntry { binding: 1, resource: buf.as_entire_binding() },
+            ]
+            .into_iter()
+            .chain((0..=a.shape.l2_chunks()).map(|c| wgpu::BindGroupEntry {
+                binding: 2 + c,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &a.weights_buf,
+                    offset: c as u64 * 16 * CHUNK_VEC4S as u64,
+                    size: wgpu::BufferSize::new(16 * CHUNK_VEC4S as u64),
+                }),
+            }))
+            .collect::<Vec<_>>(),
         });
         a.out = Some(BlockBuffers { steps, transitions: buf, staging, params, bind });
         Ok(())

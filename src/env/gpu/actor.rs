@@ -82,6 +82,12 @@ impl ActorWeights {
         [OBS_DIM, self.hidden[0], self.hidden[1], 2 * ACT_DIM]
     }
 
+    /// The WGSL module the device actor of these sizes runs (for checks of the program, e.g. the
+    /// uniform-branch rule of tests/gpu_wgsl_rules.rs).
+    pub fn program_source(&self) -> String {
+        self.shape().program_source()
+    }
+
     /// Multiply-adds of one forward pass (one environment step's actor arithmetic).
     pub fn macs(&self) -> usize {
         let s = self.sizes();
@@ -164,6 +170,16 @@ impl Shape {
         let needed = 2 + 1 + self.l2_chunks();
         ensure!(needed <= max_uniform_buffers, "the device actor needs {needed} uniform buffers, the adapter allows {max_uniform_buffers}: a smaller actor");
         Ok(())
+    }
+
+    /// The whole module: the env program, the header, `actor.wgsl`.
+    fn program_source(self) -> String {
+        let mut source = program::shader_source(None);
+        source.push_str("// ---- actor header (src/env/gpu/actor.rs) ----\n");
+        source.push_str(&self.header());
+        source.push_str("// ---- actor.wgsl ----\n");
+        source.push_str(ACTOR_WGSL);
+        source
     }
 
     /// The WGSL header of `actor.wgsl` (its module doc): sizes and offsets as `const`s, the
@@ -282,11 +298,7 @@ impl GpuEnv {
 
     fn build_actor(&self, shape: Shape, weight_bytes: u64) -> Result<DeviceActor> {
         let dev = &self.ctx.device;
-        let mut source = program::shader_source(None);
-        source.push_str("// ---- actor header (src/env/gpu/actor.rs) ----\n");
-        source.push_str(&shape.header());
-        source.push_str("// ---- actor.wgsl ----\n");
-        source.push_str(ACTOR_WGSL);
+        let source = shape.program_source();
         let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("cspr device actor"),
             source: wgpu::ShaderSource::Wgsl(source.into()),

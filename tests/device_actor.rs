@@ -231,3 +231,29 @@ fn one_block_of_k_steps_equals_shorter_blocks() {
     assert_eq!(parts[2].last_obs, whole.last_obs);
 }
 
+
+#[test]
+fn the_actor_bench_measures_every_path_and_refuses_bad_input() {
+    let Some(_ctx) = gpu_common::gpu_or_skip("device_actor bench") else { return };
+    let cfg = paper_config();
+    for backend in [cspr::config::Backend::Gpu, cspr::config::Backend::Cpu] {
+        let row = cspr::bench::env::bench_actor_one(&cfg, backend, cspr::config::Integrator::Rk4, 16, 4, 2).expect("bench row");
+        // The paper's actor: 8 x 256 + 256 x 256 + 256 x 4 multiply-adds a step.
+        assert_eq!((row.actor_sizes.clone(), row.actor_macs), (vec![8, 256, 256, 4], 8 * 256 + 256 * 256 + 256 * 4));
+        let rates = [row.kernel.0, row.full.0, row.host_actor.0, row.host_forward.0];
+        assert!(rates.iter().all(|r| r.is_finite() && *r > 0.0), "{backend:?}: {rates:?}");
+        assert_eq!(row.device_actor.is_some(), backend == cspr::config::Backend::Gpu, "{backend:?}");
+        assert!(row.device_actor.is_none_or(|d| d.0.is_finite() && d.0 > 0.0));
+    }
+    let bin = env!("CARGO_BIN_EXE_cspr");
+    for (config, steps, needle) in [("configs/paper-r3.toml", "0", "at least one step"), ("configs/spatial-4cable.toml", "2", "paper robot only")] {
+        let out = std::process::Command::new(bin)
+            .args(["bench", "env", "--config", config, "--envs", "4", "--steps", "1", "--backend", "cpu", "--actor-steps", steps])
+            .output()
+            .expect("run cspr");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{config} --actor-steps {steps}: {err}");
+        assert!(err.contains("--actor-steps") && err.contains(needle), "{err}");
+        assert!(out.stdout.is_empty(), "nothing printed before the refusal");
+    }
+}

@@ -121,6 +121,10 @@ pub(super) fn run(what: BenchCmd) -> Result<()> {
             if actor_steps == Some(0) {
                 return Err(ConfigError::new("--actor-steps", "0: a block has at least one step").into());
             }
+            if actor_steps.is_some() && !c.robot.is_planar_two_cable() {
+                let why = format!("the actor paths run the paper robot only (2 cables in the plane); this config's robot has {} cables in {} dimensions", c.robot.cables(), c.robot.dim());
+                return Err(ConfigError::new("--actor-steps", why).into());
+            }
             let b: Vec<Backend> = backend.into_iter().map(Into::into).collect();
             let i: Vec<Integrator> = integrator.into_iter().map(Into::into).collect();
             crate::bench::env::bench_env(&c, &envs, steps, &b, &i, actor_steps, json, &mut lock)

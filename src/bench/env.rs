@@ -25,6 +25,10 @@ use crate::env::robot::{self, RState, Robot};
 use crate::env::{rng, BatchedEnv, CpuEnv, Input, RobotEnv, ACT_DIM};
 use crate::gpu::GpuContext;
 use std::sync::Arc;
+
+mod actor;
+use actor::bench_actor_env;
+pub use actor::{bench_actor_one, ActorBenchRow};
 use anyhow::{Context as _, Result};
 use rand::{Rng, SeedableRng};
 use std::io::Write;
@@ -397,9 +401,13 @@ pub fn bench_env(
     steps: u32,
     backends: &[Backend],
     integrators: &[Integrator],
+    actor_block: Option<u32>,
     json: bool,
     out: &mut dyn Write,
 ) -> Result<()> {
+    if let Some(block) = actor_block {
+        return bench_actor_env(cfg, envs, steps, backends, integrators, block, json, out);
+    }
     if !json {
         writeln!(
             out,

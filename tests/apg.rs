@@ -1,14 +1,14 @@
 //! Analytic policy gradients: the step Jacobian against the closed form of the paper's Euler
 //! step, the rollout gradient against finite differences of the rollout itself, the learner's
 //! way into tail windows against the policy's rollout, the save/load round trip, and learning (the objective improves on fixed pairs).
-use candle_core::{Device, Tensor};
-use cspr::apg::{advance, rollout_gradient, ApgLearner};
+mod apg_common;
+use candle_core::Device;
+use cspr::apg::{advance, ApgLearner};
 use cspr::config::Backend;
 use cspr::rollout::{rollout, Drive};
 use cspr::config::{ActionMode, Activation, ApgConfig, Config, Integrator, Observation};
 use cspr::env::dynamics::{cable_units, EnvState, Params, V2};
 use cspr::env::jacobian::{observation_jacobian, step_derivatives};
-use cspr::sac::Actor;
 
 fn pool() -> rayon::ThreadPool {
     rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap()
@@ -89,12 +89,6 @@ fn starts(prm: &Params) -> Vec<EnvState> {
         .collect()
 }
 
-fn with_params(actor: &Actor, params: Vec<Tensor>) -> Actor {
-    let mut mlp = actor.mlp().clone();
-    mlp.set_params(params).unwrap();
-    Actor::from_mlp(mlp, 2, -20.0, 2.0).unwrap()
-}
-
 /// The gradient's directional derivative along a random direction equals the central
 /// difference of the rollout's mean reward along it.
 #[test]
@@ -109,36 +103,10 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     let pool = pool();
     // Unequal pair weights, so that their part of the gradient is checked too.
     let pw = [1.0, 2.5, 0.5];
-    let (stats, grads) = rollout_gradient(actor, &s0, &pw, &prm, &cfg_h, &pool).unwrap();
-    assert!(stats.grad_norm > 0.0 && stats.grad_norm.is_finite());
-    let params = actor.mlp().params();
     // A fixed pseudo-random direction over every parameter (the log-std head included, whose
     // gradient is zero: the rollout does not use it).
-    let mut seed = 12345u64;
-    let dirs: Vec<Tensor> = params
-        .iter()
-        .map(|p| {
-            let v: Vec<f32> = (0..p.elem_count())
-                .map(|_| {
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                    ((seed >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-                })
-                .collect();
-            Tensor::from_vec(v, p.dims(), &Device::Cpu).unwrap()
-        })
-        .collect();
-    let analytic: f64 = grads
-        .flat()
-        .iter()
-        .zip(&dirs)
-        .map(|(g, d)| f64::from((g * d).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()))
-        .sum();
-    let h = 1e-3;
-    let shifted = |sign: f64| {
-        let p: Vec<Tensor> = params.iter().zip(&dirs).map(|(p, d)| (p + d.affine(sign * h, 0.0).unwrap()).unwrap()).collect();
-        rollout_gradient(&with_params(actor, p), &s0, &pw, &prm, &cfg_h, &pool).unwrap().0.reward_mean
-    };
-    let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
+    let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(actor, &s0, &pw, &prm, &cfg_h, &pool, 12345, 1e-3);
+    assert!(grad_norm > 0.0 && grad_norm.is_finite());
     assert!(analytic.abs() > 1e-6, "a degenerate direction: {analytic}");
     let rel = (analytic - numeric).abs() / numeric.abs();
     assert!(rel < 0.02, "directional derivative {analytic} against finite differences {numeric} (relative error {rel})");

@@ -2,13 +2,13 @@
 //! batched environment's (same path draws, same references, same rewards), its rollout
 //! gradient matches finite differences of the rollout on a family of circles, and the configs
 //! APG cannot differentiate are refused with the field named.
-use candle_core::{Device, Tensor};
-use cspr::apg::{rollout_gradient, ApgLearner, Model, TrackState, Tracking};
+mod apg_common;
+use candle_core::Device;
+use cspr::apg::{ApgLearner, Model, TrackState, Tracking};
 use cspr::config::{Activation, ApgConfig, Config, PathKind};
 use cspr::env::reference::PathSpec;
 use cspr::env::robot::Robot;
 use cspr::env::{BatchedEnv, Input, RobotEnv};
-use cspr::sac::Actor;
 use std::path::PathBuf;
 
 fn config(name: &str) -> Config {
@@ -77,32 +77,8 @@ fn tracking_rollout_gradient_matches_finite_differences_of_the_rollout() {
     let pw = [1.0, 2.0, 0.5];
     let apg = ApgConfig { horizon: 60, terminal_steps: 10, ..ApgConfig::default() };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    let (stats, grads) = rollout_gradient(actor, &st, &pw, &model, &apg, &pool).unwrap();
-    assert!(stats.grad_norm > 0.0 && stats.grad_norm.is_finite());
-    let params = actor.mlp().params();
-    let mut seed = 99u64;
-    let dirs: Vec<Tensor> = params
-        .iter()
-        .map(|p| {
-            let v: Vec<f32> = (0..p.elem_count())
-                .map(|_| {
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                    ((seed >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-                })
-                .collect();
-            Tensor::from_vec(v, p.dims(), &Device::Cpu).unwrap()
-        })
-        .collect();
-    let analytic: f64 = grads.flat().iter().zip(&dirs).map(|(g, d)| f64::from((g * d).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum();
-    let h = 1e-3;
-    let shifted = |sign: f64| {
-        let p: Vec<Tensor> = params.iter().zip(&dirs).map(|(p, d)| (p + d.affine(sign * h, 0.0).unwrap()).unwrap()).collect();
-        let mut mlp = actor.mlp().clone();
-        mlp.set_params(p).unwrap();
-        let a = Actor::from_mlp(mlp, model.act_dim(), -20.0, 2.0).unwrap();
-        rollout_gradient(&a, &st, &pw, &model, &apg, &pool).unwrap().0.reward_mean
-    };
-    let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
+    let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(actor, &st, &pw, &model, &apg, &pool, 99, 1e-3);
+    assert!(grad_norm > 0.0 && grad_norm.is_finite());
     assert!(analytic.abs() > 1e-7, "a degenerate direction: {analytic}");
     let rel = (analytic - numeric).abs() / numeric.abs();
     println!("circles: directional derivative {analytic:.6e}, finite differences {numeric:.6e} (relative {rel:.2e})");

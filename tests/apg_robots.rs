@@ -1,11 +1,11 @@
 //! Analytic policy gradients on robots other than the paper's (`apg::Model` for `Robot`): the
 //! rollout gradient of a spatial robot against finite differences of the rollout itself, the
 //! shipped APG configs load and build, and a 3-D run killed with SIGKILL resumes bit for bit.
-use candle_core::{Device, Tensor};
-use cspr::apg::{rollout_gradient, ApgLearner, Model};
+mod apg_common;
+use candle_core::Device;
+use cspr::apg::{ApgLearner, Model};
 use cspr::config::{Activation, ApgConfig, Config};
 use cspr::env::robot::{self, Robot};
-use cspr::sac::Actor;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -37,32 +37,8 @@ fn robot_rollout_gradient_matches_finite_differences_of_the_rollout() {
         let pw = [1.0, 2.0, 0.5];
         let apg = ApgConfig { horizon: 40, terminal_steps: 10, ..ApgConfig::default() };
         let pool = pool();
-        let (stats, grads) = rollout_gradient(actor, &starts, &pw, &r, &apg, &pool).unwrap();
-        assert!(stats.grad_norm > 0.0 && stats.grad_norm.is_finite(), "{name}");
-        let params = actor.mlp().params();
-        let mut seed = 12345u64;
-        let dirs: Vec<Tensor> = params
-            .iter()
-            .map(|p| {
-                let v: Vec<f32> = (0..p.elem_count())
-                    .map(|_| {
-                        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        ((seed >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
-                    })
-                    .collect();
-                Tensor::from_vec(v, p.dims(), &Device::Cpu).unwrap()
-            })
-            .collect();
-        let analytic: f64 = grads.flat().iter().zip(&dirs).map(|(g, d)| f64::from((g * d).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum();
-        let h = 1e-3;
-        let shifted = |sign: f64| {
-            let p: Vec<Tensor> = params.iter().zip(&dirs).map(|(p, d)| (p + d.affine(sign * h, 0.0).unwrap()).unwrap()).collect();
-            let mut mlp = actor.mlp().clone();
-            mlp.set_params(p).unwrap();
-            let a = Actor::from_mlp(mlp, Model::act_dim(&r), -20.0, 2.0).unwrap();
-            rollout_gradient(&a, &starts, &pw, &r, &apg, &pool).unwrap().0.reward_mean
-        };
-        let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
+        let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(actor, &starts, &pw, &r, &apg, &pool, 12345, 1e-3);
+        assert!(grad_norm > 0.0 && grad_norm.is_finite(), "{name}");
         assert!(analytic.abs() > 1e-7, "{name}: a degenerate direction: {analytic}");
         let rel = (analytic - numeric).abs() / numeric.abs();
         println!("{name}: directional derivative {analytic:.6e}, finite differences {numeric:.6e} (relative {rel:.2e})");

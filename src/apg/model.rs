@@ -2,12 +2,12 @@
 //! step with its Jacobians (`env::jacobian`). The paper's robot (`Params`: `action::step`, the
 //! path every paper config evaluates on) and any point-mass robot (`Robot`: `robot::step`) are
 //! both models, so one rollout and one backward pass serve every robot.
-use crate::env::dynamics::{observation, EnvState, Params};
+use crate::env::dynamics::{observation, EnvState, Params, StepResult};
 use crate::env::jacobian::{
     observation_jacobian, robot_observation_jacobian, robot_state_dim, robot_step_derivatives, robot_step_derivatives_fd, step_derivatives,
     step_derivatives_fd, StepJacobian, STATE_DIM,
 };
-use crate::env::robot::{self, RState, Robot};
+use crate::env::robot::{self, RState, RStepResult, Robot};
 use crate::env::{action, ACT_DIM, OBS_DIM};
 
 /// What one step reports to the learner.
@@ -17,6 +17,18 @@ pub struct StepInfo {
     pub error: f64,
     pub terminated: bool,
     pub invalid_action: bool,
+}
+
+impl From<&StepResult> for StepInfo {
+    fn from(r: &StepResult) -> Self {
+        Self { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }
+    }
+}
+
+impl From<&RStepResult> for StepInfo {
+    fn from(r: &RStepResult) -> Self {
+        Self { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }
+    }
 }
 
 /// A robot's physics as the rollout sees it.
@@ -75,18 +87,15 @@ impl Model for Params {
         observation_jacobian(s, self).iter().flatten().copied().collect()
     }
     fn step(&self, s: &mut EnvState, u: &[f64]) -> StepInfo {
-        let r = action::step(s, [u[0], u[1]], self);
-        StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }
+        StepInfo::from(&action::step(s, [u[0], u[1]], self))
     }
     fn step_jacobian(&self, s: &EnvState, u: &[f64]) -> (EnvState, StepInfo, StepJacobian) {
         let d = step_derivatives(s, [u[0], u[1]], self);
-        let r = d.result;
-        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }, (&d).into())
+        (d.next, StepInfo::from(&d.result), (&d).into())
     }
     fn step_jacobian_fd(&self, s: &EnvState, u: &[f64], h: f64) -> (EnvState, StepInfo, StepJacobian) {
         let d = step_derivatives_fd(s, [u[0], u[1]], self, h);
-        let r = d.result;
-        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }, (&d).into())
+        (d.next, StepInfo::from(&d.result), (&d).into())
     }
     fn step_jacobian_into(&self, s: &EnvState, u: &[f64], out: &mut [f64]) -> (EnvState, StepInfo) {
         let d = step_derivatives(s, [u[0], u[1]], self);
@@ -101,8 +110,7 @@ impl Model for Params {
         let rx = du + ns * na;
         out[rx..rx + ns].copy_from_slice(&d.dreward_dstate);
         out[rx + ns..rx + ns + na].copy_from_slice(&d.dreward_daction);
-        let r = d.result;
-        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action })
+        (d.next, StepInfo::from(&d.result))
     }
 }
 
@@ -129,18 +137,15 @@ impl Model for Robot {
         robot_observation_jacobian(s, self)
     }
     fn step(&self, s: &mut RState, u: &[f64]) -> StepInfo {
-        let r = robot::step(s, u, self);
-        StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }
+        StepInfo::from(&robot::step(s, u, self))
     }
     fn step_jacobian(&self, s: &RState, u: &[f64]) -> (RState, StepInfo, StepJacobian) {
         let d = robot_step_derivatives(s, u, self);
-        let r = d.result;
-        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }, d.jac)
+        (d.next, StepInfo::from(&d.result), d.jac)
     }
     fn step_jacobian_fd(&self, s: &RState, u: &[f64], h: f64) -> (RState, StepInfo, StepJacobian) {
         let d = robot_step_derivatives_fd(s, u, self, h);
-        let r = d.result;
-        (d.next, StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }, d.jac)
+        (d.next, StepInfo::from(&d.result), d.jac)
     }
 }
 

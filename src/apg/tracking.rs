@@ -9,7 +9,7 @@
 //! with no derivative); both train with SAC.
 use super::model::{Model, StepInfo};
 use crate::env::cpu_robot::begin_episode_path;
-use crate::env::jacobian::{robot_observation_jacobian, robot_state_dim, robot_step_derivatives_fd_on, robot_step_derivatives_on, StepJacobian};
+use crate::env::jacobian::{robot_observation_jacobian, robot_state_dim, robot_step_derivatives_fd_on, robot_step_derivatives_on, robot_step_on, StepJacobian};
 use crate::env::reference::{Path, PathSpec, Periodic, RefPoint};
 use crate::env::robot::{self, RState, Robot};
 
@@ -39,10 +39,6 @@ pub struct Tracking {
     pub robot: Robot,
 }
 
-fn info(r: &robot::RStepResult) -> StepInfo {
-    StepInfo { reward: r.reward, error: r.error, terminated: r.terminated, invalid_action: r.invalid_action }
-}
-
 impl Model for Tracking {
     type State = TrackState;
     fn obs_dim(&self) -> usize {
@@ -61,21 +57,18 @@ impl Model for Tracking {
         robot_observation_jacobian(&st.s, &self.robot)
     }
     fn step(&self, st: &mut TrackState, u: &[f64]) -> StepInfo {
-        let (path, dt) = (st.path, self.robot.base.dt);
-        let r = robot::step_with(&mut st.s, u, &self.robot, &mut |s: &mut RState| {
-            let q = path.at(s.step as f64 * dt);
-            (s.target, s.target_v, s.target_a) = (q.p, q.v, q.a);
-        });
-        info(&r)
+        let path = st.path;
+        let at = |t: f64| -> RefPoint { path.at(t) };
+        StepInfo::from(&robot_step_on(&mut st.s, u, &self.robot, Some(&at)))
     }
     fn step_jacobian(&self, st: &TrackState, u: &[f64]) -> (TrackState, StepInfo, StepJacobian) {
         let at = |t: f64| -> RefPoint { st.path.at(t) };
         let d = robot_step_derivatives_on(&st.s, u, &self.robot, Some(&at));
-        (TrackState { s: d.next, path: st.path }, info(&d.result), d.jac)
+        (TrackState { s: d.next, path: st.path }, StepInfo::from(&d.result), d.jac)
     }
     fn step_jacobian_fd(&self, st: &TrackState, u: &[f64], h: f64) -> (TrackState, StepInfo, StepJacobian) {
         let at = |t: f64| -> RefPoint { st.path.at(t) };
         let d = robot_step_derivatives_fd_on(&st.s, u, &self.robot, h, Some(&at));
-        (TrackState { s: d.next, path: st.path }, info(&d.result), d.jac)
+        (TrackState { s: d.next, path: st.path }, StepInfo::from(&d.result), d.jac)
     }
 }

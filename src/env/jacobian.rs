@@ -306,8 +306,9 @@ fn move_reference<T: Real>(s: &mut RState<T>, path: ReferenceAt<'_>, dt: f64) {
 }
 
 /// [`robot::step`], or with `path` its tracking step (`robot::step_with`, the reference moved
-/// to the next step's time before the reward reads it).
-fn robot_step_on<T: Real>(s: &mut RState<T>, u: &[T], r: &Robot, path: Option<ReferenceAt<'_>>) -> RStepResult<T> {
+/// to the next step's time before the reward reads it): the step APG's tracking model takes
+/// and the one its Jacobians differentiate.
+pub fn robot_step_on<T: Real>(s: &mut RState<T>, u: &[T], r: &Robot, path: Option<ReferenceAt<'_>>) -> RStepResult<T> {
     match path {
         None => robot::step(s, u, r),
         Some(f) => robot::step_with(s, u, r, &mut |s: &mut RState<T>| move_reference(s, f, r.base.dt)),

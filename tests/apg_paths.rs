@@ -49,7 +49,7 @@ fn tracking_model_steps_like_the_batched_env() {
             assert_eq!(&obs0[i * no..(i + 1) * no], &o[..], "{kind:?} env {i}: first observation");
         }
         for k in 0..300 {
-            let u: Vec<f32> = (0..n * na).map(|j| (0.3 * ((k * 7 + j * 3) as f32).sin()) as f32).collect();
+            let u: Vec<f32> = (0..n * na).map(|j| 0.3 * ((k * 7 + j * 3) as f32).sin()).collect();
             let out = env.step(Input::Actions(&u)).unwrap().clone();
             for (i, s) in st.iter_mut().enumerate() {
                 let uu: Vec<f64> = u[i * na..(i + 1) * na].iter().map(|&x| x as f64).collect();

@@ -192,15 +192,6 @@ def make_update(task):
         w = jnp.where(p < lo, jnp.where(v < 0.0, 0.0, v), jnp.where(p > hi, jnp.where(v > 0.0, 0.0, v), v))
         return q, w
 
-    def reward(eps):
-        if P.reward == "r1":
-            r = -P.k[0] * eps
-        elif P.reward == "r2":
-            r = -P.k[1] * eps * eps
-        else:
-            r = P.k[2] / (1.0 + P.k[3] * eps)
-        return r - P.k_distance * eps
-
     def fade(x, scale):
         return x / (x + scale) if scale > 0.0 else 1.0
 
@@ -216,7 +207,7 @@ def make_update(task):
         p2, v2 = apply_walls(*integrate(p, v, t))
         a2 = accel(p2, t)
         eps = safe_norm(target - p2)
-        return (p2, v2, a2), reward(eps) - rate, eps
+        return (p2, v2, a2), cspr_env.reward_of(eps, P) - rate, eps
 
     def observe(state, target):
         p, v, a = state

@@ -185,6 +185,8 @@ fn force_scale(pr: AllocProblem) -> f32 {
 struct FastPath {
     t: array<f32, 8>,
     ok: bool,
+    // |A t - f|, the check's own (the allocation reports it).
+    residual: f32,
 }
 
 // The fast path (allocation/mod.rs `interior_optimum`): t = t_mid + d, d the minimum-norm
@@ -236,8 +238,9 @@ fn interior_optimum(pr: AllocProblem) -> FastPath {
         t[j] = s;
         ok = ok & (p.t_min[j] <= s) & (s <= p.t_max[j]);
     }
-    ok = ok & (alloc_residual(pr, t) <= ALLOC_FEAS_TOL * force_scale(pr));
-    return FastPath(t, ok);
+    let residual = alloc_residual(pr, t);
+    ok = ok & (residual <= ALLOC_FEAS_TOL * force_scale(pr));
+    return FastPath(t, ok, residual);
 }
 
 // Phase 1: bounded-variable least squares (allocation/mod.rs `bounded_least_squares`).
@@ -424,7 +427,7 @@ fn min_norm_tensions(pr: AllocProblem, t0: array<f32, 8>, set0: ActiveSet) -> Ph
 fn allocate(pr: AllocProblem) -> Allocation {
     let fp = interior_optimum(pr);
     if (fp.ok) {
-        return Allocation(fp.t, true, alloc_residual(pr, fp.t), vec2u(0u, 0u), true);
+        return Allocation(fp.t, true, fp.residual, vec2u(0u, 0u), true);
     }
     return allocate_active_set(pr);
 }

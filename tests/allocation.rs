@@ -203,8 +203,9 @@ fn fast_path_gives_the_active_set_answer() {
             let (al, slow) = (allocate(&a, &f, &lim), allocate_active_set(&a, &f, &lim));
             assert_eq!(al.feasible, slow.feasible, "{fam:?} case {case}: the flag");
             match interior_optimum(&a, &f, &lim) {
-                Some(t) => {
+                Some((t, residual)) => {
                     fast += 1;
+                    assert_eq!(al.residual, residual, "{fam:?} case {case}: the fast path's residual is the one reported");
                     assert_eq!(&al.t[..m], &t[..m], "{fam:?} case {case}: allocate takes the fast path where it applies");
                     let dev = (0..m).map(|j| (al.t[j] - slow.t[j]).abs()).fold(0.0, f64::max);
                     assert!(dev <= 1e-9, "{fam:?} case {case}: {dev:e} N from the active-set answer");

@@ -535,8 +535,8 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
     if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
         return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
     }
-    if let Some(t) = interior_optimum(a, f, lim) {
-        return Allocation { t, feasible: true, residual: a.residual(&t, f), iterations: [0, 0], converged: true };
+    if let Some((t, residual)) = interior_optimum(a, f, lim) {
+        return Allocation { t, feasible: true, residual, iterations: [0, 0], converged: true };
     }
     allocate_active_set(a, f, lim)
 }
@@ -564,9 +564,10 @@ pub fn allocate_active_set(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> All
 /// middle of the range. Where it lies within every limit and gives the force (within
 /// [`FEAS_TOL`]) it is the QP's optimum itself (the unique point of t_mid + range(A^T) on
 /// A t = f), so both phases would end there; that is the common case of a pretensioned robot,
-/// and it costs one QR of A^T (n Gram-Schmidt steps) instead of their iterations. None
-/// otherwise: a limit crossed, or a row of A within [`RANK_TOL`] of the span of those before.
-pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<[f64; MAX_M]> {
+/// and it costs one QR of A^T (n Gram-Schmidt steps) instead of their iterations. The tensions
+/// with their residual `|A t - f|` (the check's own); None otherwise: a limit crossed, or a row
+/// of A within [`RANK_TOL`] of the span of those before.
+pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<([f64; MAX_M], f64)> {
     let (n, m) = (a.n, a.m);
     let c = lim.mid();
     let ac = a.apply(&c);
@@ -624,7 +625,8 @@ pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option
         t[j] = s;
         inside &= lim.t_min[j] <= s && s <= lim.t_max[j];
     }
-    (inside && a.residual(&t, f) <= FEAS_TOL * force_scale(a, f, lim)).then_some(t)
+    let residual = a.residual(&t, f);
+    (inside && residual <= FEAS_TOL * force_scale(a, f, lim)).then_some((t, residual))
 }
 
 /// Can the robot be held at rest: is `f_hold` (the force the cables must supply at rest, -m g for

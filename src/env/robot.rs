@@ -162,7 +162,56 @@ pub struct RStepResult<T = f64> {
 }
 
 /// Unit vectors from the mass toward each anchor (zero for a cable of zero length).
+#[inline]
 pub fn cable_units<T: Real>(p: Vector3<T>, r: &Robot) -> [Vector3<T>; MAX_M] {
+    T::cable_units(p, r)
+}
+
+/// [`cable_units`] in f64, by [`unit_vectors`].
+#[inline]
+pub fn cable_units_f64(p: V3, r: &Robot) -> [V3; MAX_M] {
+    unit_vectors(&r.anchors, &[p; MAX_M], r.cables)
+}
+
+/// The unit vectors from `from[j]` toward `to[j]` for the cables j < m, zero past m and for a
+/// cable of zero length (|d| <= `MIN_CABLE_LENGTH`): the generic code's operations bit for bit
+/// (d = to - from, |d| = sqrt((dx dx + dy dy) + dz dz) as nalgebra's dot and norm, d / |d| per
+/// component), each done over all `MAX_M` cables at once so that they vectorise, with AVX where
+/// the CPU has it (the square roots and divisions are most of a step's time; IEEE rounds each
+/// of them the same in every width).
+#[inline]
+pub fn unit_vectors(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX (checked just above).
+        return unsafe { unit_vectors_avx(to, from, m) };
+    }
+    unit_vectors_body(to, from, m)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn unit_vectors_avx(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    unit_vectors_body(to, from, m)
+}
+
+#[inline(always)]
+fn unit_vectors_body(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    let (mut x, mut y, mut z) = ([0.0; MAX_M], [0.0; MAX_M], [0.0; MAX_M]);
+    for j in 0..MAX_M {
+        let (a, b) = (&to[j], &from[j]);
+        let (dx, dy, dz) = (a.x - b.x, a.y - b.y, a.z - b.z);
+        let len = (dx * dx + dy * dy + dz * dz).sqrt();
+        let keep = j < m && len > MIN_CABLE_LENGTH;
+        x[j] = if keep { dx / len } else { 0.0 };
+        y[j] = if keep { dy / len } else { 0.0 };
+        z[j] = if keep { dz / len } else { 0.0 };
+    }
+    std::array::from_fn(|j| V3::new(x[j], y[j], z[j]))
+}
+
+/// [`cable_units`] for any scalar: the definition, which `cable_units_f64` follows bit for bit.
+pub fn cable_units_generic<T: Real>(p: Vector3<T>, r: &Robot) -> [Vector3<T>; MAX_M] {
     let mut e = [Vector3::zeros(); MAX_M];
     for j in 0..r.cables {
         let d = c3::<T>(r.anchors[j]) - p;
@@ -395,8 +444,10 @@ pub fn residual_fade_factor<T: Real>(s: &RState<T>, r: &Robot) -> T {
 /// Tensions for a sanitized normalized action (`action::tensions` for m cables), and whether
 /// the allocation it used (if any) was infeasible.
 pub fn tensions<T: Real>(action: &[T], s: &RState<T>, r: &Robot) -> (Tensions<T>, bool) {
-    let fade = residual_fade_factor(s, r) * r.base.residual_scale;
+    // The fade only where a residual is taken: the absolute action never reads it.
+    let fade = || residual_fade_factor(s, r) * r.base.residual_scale;
     let around = |(base, al): (Tensions<T>, Allocation)| {
+        let fade = fade();
         let mut t = [T::zero(); MAX_M];
         for j in 0..r.cables {
             t[j] = (base[j] + fade * r.t_half(j) * action[j]).clamp_to(r.t_lo[j], r.t_hi[j]);
@@ -416,7 +467,7 @@ pub fn tensions<T: Real>(action: &[T], s: &RState<T>, r: &Robot) -> (Tensions<T>
         ActionMode::PdAccelResidual => {
             // The acceleration this fraction of the mean half-range gives the mass.
             let half = (0..r.cables).map(|j| r.t_half(j)).sum::<f64>() / r.cables as f64;
-            let k = fade * half / r.base.mass;
+            let k = fade() * half / r.base.mass;
             let mut a_d = action_pd_acceleration(s, r);
             for i in 0..r.dim {
                 a_d[i] += k * action[i];

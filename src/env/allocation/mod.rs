@@ -135,9 +135,17 @@ impl Structure {
         if let Some((j, c)) = cols.iter().enumerate().find(|(_, c)| c.len() != n) {
             return Err(AllocationError::Ragged { row: j, got: c.len(), want: n });
         }
-        let rows: Vec<Vec<f64>> = (0..n).map(|k| cols.iter().map(|c| c[k]).collect()).collect();
-        let refs: Vec<&[f64]> = rows.iter().map(|r| r.as_slice()).collect();
-        Self::from_rows(&refs)
+        if n == 0 || n > MAX_N {
+            return Err(AllocationError::Rows(n));
+        }
+        // Straight into the fixed array (every allocation of a platform builds one).
+        let mut a = [[0.0; MAX_M]; MAX_N];
+        for (j, c) in cols.iter().enumerate() {
+            for k in 0..n {
+                a[k][j] = c[k];
+            }
+        }
+        Ok(Self { n, m, a })
     }
 
     pub fn n(&self) -> usize {
@@ -329,8 +337,51 @@ pub struct ActiveSet {
 /// The force scale the feasibility and optimality tests are relative to:
 /// 1 + |f| + sum_j |a_j| max(|t_min_j|, |t_max_j|).
 pub fn force_scale(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> f64 {
+    force_scale_of(a, f, lim, &column_norms(a))
+}
+
+/// Each column's norm (entries past m are 0).
+fn column_norms(a: &Structure) -> [f64; MAX_M] {
+    let mut out = [0.0; MAX_M];
+    for (j, o) in out.iter_mut().enumerate().take(a.m) {
+        *o = a.column_norm(j);
+    }
+    out
+}
+
+/// [`force_scale`] from the column norms at hand.
+fn force_scale_of(a: &Structure, f: &[f64; MAX_N], lim: &Limits, norms: &[f64; MAX_M]) -> f64 {
     let fnorm = (0..a.n).map(|k| f[k] * f[k]).sum::<f64>().sqrt();
-    1.0 + fnorm + (0..a.m).map(|j| a.column_norm(j) * lim.t_min[j].abs().max(lim.t_max[j].abs())).sum::<f64>()
+    1.0 + fnorm + (0..a.m).map(|j| norms[j] * lim.t_min[j].abs().max(lim.t_max[j].abs())).sum::<f64>()
+}
+
+/// One allocation's column norms and force scale, each computed once and only when first asked
+/// for (the fast path mostly needs neither).
+struct Scales<'a> {
+    a: &'a Structure,
+    f: &'a [f64; MAX_N],
+    lim: &'a Limits,
+    norms: Option<[f64; MAX_M]>,
+    scale: Option<f64>,
+}
+
+impl<'a> Scales<'a> {
+    fn new(a: &'a Structure, f: &'a [f64; MAX_N], lim: &'a Limits) -> Self {
+        Self { a, f, lim, norms: None, scale: None }
+    }
+
+    fn norms(&mut self) -> [f64; MAX_M] {
+        *self.norms.get_or_insert_with(|| column_norms(self.a))
+    }
+
+    fn scale(&mut self) -> f64 {
+        if let Some(s) = self.scale {
+            return s;
+        }
+        let s = force_scale_of(self.a, self.f, self.lim, &self.norms());
+        self.scale = Some(s);
+        s
+    }
 }
 
 /// The columns of A as `lstsq` columns (phase 1's matrix A_F).
@@ -347,9 +398,15 @@ fn columns_of(a: &Structure) -> [[f64; MAX_M]; MAX_M] {
 /// Phase 1: the bounded least-squares tensions min |A t - f|^2 over the box (module doc), with
 /// the active set they end on, the iterations used and whether the optimality test was met.
 pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> ([f64; MAX_M], ActiveSet, u32, bool) {
+    bounded_least_squares_in(a, f, lim, &mut Scales::new(a, f, lim))
+}
+
+fn bounded_least_squares_in(a: &Structure, f: &[f64; MAX_N], lim: &Limits, sc: &mut Scales) -> ([f64; MAX_M], ActiveSet, u32, bool) {
     let (n, m) = (a.n, a.m);
     let cols = columns_of(a);
-    let scale = force_scale(a, f, lim);
+    let scale = sc.scale();
+    // The tolerances' column norms, once (they were taken again at every iteration).
+    let norms = sc.norms();
     let mut t = lim.t_min;
     let mut aset = ActiveSet::default();
     // `inner`: stepping back after a bound was crossed (no new cable enters until a solve lands
@@ -375,7 +432,7 @@ pub fn bounded_least_squares(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> (
                 let w = dot(&cols[j], &r, n);
                 let up = (aset.upper >> j) & 1 == 1;
                 let v = if up { -w } else { w };
-                let tol = KKT_TOL * a.column_norm(j) * scale;
+                let tol = KKT_TOL * norms[j] * scale;
                 if (aset.free >> j) & 1 == 0 && movable && v > tol && v > best {
                     best = v;
                     entered = j;
@@ -535,10 +592,11 @@ pub fn allocate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Allocation {
     if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
         return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
     }
-    if let Some((t, residual)) = interior_optimum(a, f, lim) {
+    let mut sc = Scales::new(a, f, lim);
+    if let Some((t, residual)) = interior_optimum_in(a, f, lim, &mut sc) {
         return Allocation { t, feasible: true, residual, iterations: [0, 0], converged: true };
     }
-    allocate_active_set(a, f, lim)
+    active_set_in(a, f, lim, &mut sc)
 }
 
 /// [`allocate`] without its fast path: the two active-set phases on every wrench (for the
@@ -550,9 +608,14 @@ pub fn allocate_active_set(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> All
     if !(a.finite() && f[..a.n].iter().all(|x| x.is_finite())) {
         return Allocation { t: mid, feasible: false, residual: f64::INFINITY, iterations: [0, 0], converged: false };
     }
-    let (t1, aset, it1, ok1) = bounded_least_squares(a, f, lim);
+    active_set_in(a, f, lim, &mut Scales::new(a, f, lim))
+}
+
+/// The two phases on finite inputs, with the allocation's scales.
+fn active_set_in(a: &Structure, f: &[f64; MAX_N], lim: &Limits, sc: &mut Scales) -> Allocation {
+    let (t1, aset, it1, ok1) = bounded_least_squares_in(a, f, lim, sc);
     let r1 = a.residual(&t1, f);
-    if !(r1 <= FEAS_TOL * force_scale(a, f, lim)) {
+    if !(r1 <= FEAS_TOL * sc.scale()) {
         return Allocation { t: t1, feasible: false, residual: r1, iterations: [it1, 0], converged: ok1 };
     }
     let (t2, it2, ok2) = min_norm_tensions(a, lim, &t1, aset);
@@ -568,6 +631,23 @@ pub fn allocate_active_set(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> All
 /// with their residual `|A t - f|` (the check's own); None otherwise: a limit crossed, or a row
 /// of A within [`RANK_TOL`] of the span of those before.
 pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<([f64; MAX_M], f64)> {
+    let (t, residual) = interior_candidate(a, f, lim)?;
+    (residual <= FEAS_TOL * force_scale(a, f, lim)).then_some((t, residual))
+}
+
+/// [`interior_optimum`] inside [`allocate`] (finite inputs): the same answer with the force scale
+/// taken only when the residual needs it. With every entry of A at most 1e150 in magnitude no
+/// column norm overflows, so the scale is 1 plus non-negative terms (or +inf), at least 1 with
+/// monotone rounding: a residual within `FEAS_TOL` then passes the test whatever the scale.
+fn interior_optimum_in(a: &Structure, f: &[f64; MAX_N], lim: &Limits, sc: &mut Scales) -> Option<([f64; MAX_M], f64)> {
+    let (t, residual) = interior_candidate(a, f, lim)?;
+    let sure = residual <= FEAS_TOL && a.a.iter().flatten().all(|x| x.abs() <= 1e150);
+    (sure || residual <= FEAS_TOL * sc.scale()).then_some((t, residual))
+}
+
+/// The fast path's tensions with their residual when they lie within every limit; None when a
+/// limit is crossed or a row is dependent (the residual is then not needed).
+fn interior_candidate(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option<([f64; MAX_M], f64)> {
     let (n, m) = (a.n, a.m);
     let c = lim.mid();
     let ac = a.apply(&c);
@@ -625,8 +705,10 @@ pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option
         t[j] = s;
         inside &= lim.t_min[j] <= s && s <= lim.t_max[j];
     }
-    let residual = a.residual(&t, f);
-    (inside && residual <= FEAS_TOL * force_scale(a, f, lim)).then_some((t, residual))
+    if !inside {
+        return None;
+    }
+    Some((t, a.residual(&t, f)))
 }
 
 /// Can the robot be held at rest: is `f_hold` (the force the cables must supply at rest, -m g for

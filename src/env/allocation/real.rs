@@ -74,6 +74,13 @@ pub trait Real:
     /// The tensions of [`allocate`] for the structure with columns `cols` (n rows, m cables)
     /// and wrench `f`, with the f64 allocation (its flags) beside them.
     fn allocate(cols: &[[Self; MAX_N]; MAX_M], n: usize, m: usize, f: &[Self; MAX_N], lim: &Limits) -> ([Self; MAX_M], Allocation);
+    /// `robot::cable_units` in this scalar: the generic code, but for f64, which lays the same
+    /// operations out across the cables so that they vectorise (the hot loop of every
+    /// point-mass step; bit for bit the generic code's, `robot::tests`).
+    #[inline]
+    fn cable_units(p: nalgebra::Vector3<Self>, r: &crate::env::robot::Robot) -> [nalgebra::Vector3<Self>; MAX_M] {
+        crate::env::robot::cable_units_generic(p, r)
+    }
 }
 
 /// The f64 structure and wrench of generic ones (their values).
@@ -124,6 +131,10 @@ impl Real for f64 {
         let (a, f) = values(cols, n, m, f);
         let al = allocate(&a, &f, lim);
         (al.t, al)
+    }
+    #[inline]
+    fn cable_units(p: nalgebra::Vector3<f64>, r: &crate::env::robot::Robot) -> [nalgebra::Vector3<f64>; MAX_M] {
+        crate::env::robot::cable_units_f64(p, r)
     }
 }
 

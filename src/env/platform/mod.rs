@@ -175,6 +175,13 @@ pub fn attachments_world(rot: &M3, r: &Platform) -> [V3; MAX_M] {
 
 /// Unit vectors from each attachment to its anchor (zero for a cable of zero length).
 pub fn cable_units(p: V3, rb: &[V3; MAX_M], r: &Platform) -> [V3; MAX_M] {
+    // x_j = p + R b_j, then a_j - x_j as before: `robot::unit_vectors` is this loop, vectorised.
+    let x: [V3; MAX_M] = std::array::from_fn(|j| p + rb[j]);
+    super::robot::unit_vectors(&r.anchors, &x, r.cables)
+}
+
+/// [`cable_units`] as written before `robot::unit_vectors` (its tests hold the two together).
+pub fn cable_units_reference(p: V3, rb: &[V3; MAX_M], r: &Platform) -> [V3; MAX_M] {
     let mut e = [V3::zeros(); MAX_M];
     for j in 0..r.cables {
         let d = r.anchors[j] - (p + rb[j]);
@@ -254,7 +261,12 @@ fn cable_wrench_rot(p: V3, rot: &M3, t: &Tensions, r: &Platform) -> (V3, V3) {
 /// The tensions in the limits that give wrench (f, tau) at the pose, nearest the middle of the
 /// ranges; else the nearest wrench the limits allow, flagged infeasible.
 pub fn allocate_wrench(p: V3, q: &Quaternion<f64>, f: V3, tau: V3, r: &Platform) -> Allocation {
-    allocation::allocate(&structure(p, q, r), &wrench_for(f, tau, r), &r.limits)
+    allocate_wrench_at(&structure(p, q, r), f, tau, r)
+}
+
+/// [`allocate_wrench`] with the pose's structure matrix at hand (one matrix for several wrenches).
+pub fn allocate_wrench_at(a: &Structure, f: V3, tau: V3, r: &Platform) -> Allocation {
+    allocation::allocate(a, &wrench_for(f, tau, r), &r.limits)
 }
 
 /// Can the platform be held at rest at this pose with tensions in [t_min, t_hi - margin (t_hi -

@@ -6,7 +6,7 @@
 //! on the position's bits (`orientation_for`). So an evaluation set of positions fixes the whole
 //! poses, `cspr eval`'s holdability is decided on the pose the env runs, and nothing else is stored.
 use super::elastic::{self, Winches};
-use super::{accelerations, allocate_wrench, apply_walls, gyroscopic, holdable, integrate, rotation, Body, Platform, UQ};
+use super::{accelerations, allocate_wrench, allocate_wrench_at, apply_walls, gyroscopic, holdable, integrate, rotation, Body, Platform, UQ};
 use crate::config::{ActionMode, ControlConfig, Workspace};
 use crate::env::allocation::{Allocation, MAX_M};
 use crate::env::control::PdGains;
@@ -118,15 +118,16 @@ const SCALE_HALVINGS: u32 = 6;
 /// torque, in N m, against force, in N, and can spin the platform away on long moves).
 pub fn pd_tensions(s: &PState, r: &Platform, g: &PdGains) -> Allocation {
     let (f, tau) = pd_wrench(s, r, g);
-    let (p, q) = (s.body.p, &s.body.q);
-    let full = allocate_wrench(p, q, f, tau, r);
+    // One structure matrix for the pose, whichever wrenches are tried on it.
+    let a = super::structure(s.body.p, &s.body.q, r);
+    let full = allocate_wrench_at(&a, f, tau, r);
     if full.feasible {
         return full;
     }
     let f_static = -r.gravity * r.mass;
     let mut k = 0.5;
     for _ in 0..SCALE_HALVINGS {
-        let al = allocate_wrench(p, q, f_static + (f - f_static) * k, tau * k, r);
+        let al = allocate_wrench_at(&a, f_static + (f - f_static) * k, tau * k, r);
         if al.feasible {
             return Allocation { feasible: false, ..al };
         }
@@ -159,8 +160,9 @@ pub fn pose_error(s: &PState, r: &Platform) -> f64 {
 /// half each range around the static tensions (`residual`) or the PD's (`pd_residual`); and
 /// whether the allocation used was infeasible.
 pub fn tensions(action: &[f64], s: &PState, r: &Platform) -> (Tensions, bool) {
-    let fade = r.base.residual_scale * residual_fade_factor(s, r);
+    // The fade (an atan2 and two norms) only where a residual is taken: absolute never reads it.
     let around = |base: Allocation| {
+        let fade = r.base.residual_scale * residual_fade_factor(s, r);
         let mut t = [0.0; MAX_M];
         for j in 0..r.cables {
             t[j] = (base.t[j] + fade * r.t_half(j) * action[j]).clamp(r.t_lo[j], r.t_hi[j]);

@@ -174,40 +174,60 @@ pub fn cable_units_f64(p: V3, r: &Robot) -> [V3; MAX_M] {
 }
 
 /// The unit vectors from `from[j]` toward `to[j]` for the cables j < m, zero past m and for a
-/// cable of zero length (|d| <= `MIN_CABLE_LENGTH`): the generic code's operations bit for bit
-/// (d = to - from, |d| = sqrt((dx dx + dy dy) + dz dz) as nalgebra's dot and norm, d / |d| per
-/// component), each done over all `MAX_M` cables at once so that they vectorise, with AVX where
-/// the CPU has it (the square roots and divisions are most of a step's time; IEEE rounds each
-/// of them the same in every width).
+/// cable of zero length (|d| <= `MIN_CABLE_LENGTH`): [`cable_geometry`]'s `units`.
 #[inline]
 pub fn unit_vectors(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    cable_geometry(to, from, m).units
+}
+
+/// The cables' lines d_j = to_j - from_j for j < m: their lengths, their directions d / |d| (zero
+/// where |d| is not above 0) and their unit vectors (`dir`, zero where |d| <= `MIN_CABLE_LENGTH`);
+/// zero past m.
+#[derive(Debug, Clone, Copy)]
+pub struct CableGeometry {
+    pub len: [f64; MAX_M],
+    pub dir: [V3; MAX_M],
+    pub units: [V3; MAX_M],
+}
+
+/// [`CableGeometry`] by the generic code's operations bit for bit (d = to - from, |d| =
+/// sqrt((dx dx + dy dy) + dz dz) as nalgebra's dot and norm, d / |d| per component), each done
+/// over all `MAX_M` cables at once so that they vectorise, with AVX where the CPU has it (the
+/// square roots and divisions are most of a step's time; IEEE rounds each of them the same in
+/// every width, and nothing here is fused).
+#[inline]
+pub fn cable_geometry(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> CableGeometry {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx") {
         // SAFETY: the CPU has AVX (checked just above).
-        return unsafe { unit_vectors_avx(to, from, m) };
+        return unsafe { cable_geometry_avx(to, from, m) };
     }
-    unit_vectors_body(to, from, m)
+    cable_geometry_body(to, from, m)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
-fn unit_vectors_avx(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
-    unit_vectors_body(to, from, m)
+fn cable_geometry_avx(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> CableGeometry {
+    cable_geometry_body(to, from, m)
 }
 
 #[inline(always)]
-fn unit_vectors_body(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
-    let (mut x, mut y, mut z) = ([0.0; MAX_M], [0.0; MAX_M], [0.0; MAX_M]);
+fn cable_geometry_body(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> CableGeometry {
+    let (mut l, mut x, mut y, mut z) = ([0.0; MAX_M], [0.0; MAX_M], [0.0; MAX_M], [0.0; MAX_M]);
+    let mut unit = [false; MAX_M];
     for j in 0..MAX_M {
         let (a, b) = (&to[j], &from[j]);
         let (dx, dy, dz) = (a.x - b.x, a.y - b.y, a.z - b.z);
         let len = (dx * dx + dy * dy + dz * dz).sqrt();
-        let keep = j < m && len > MIN_CABLE_LENGTH;
-        x[j] = if keep { dx / len } else { 0.0 };
-        y[j] = if keep { dy / len } else { 0.0 };
-        z[j] = if keep { dz / len } else { 0.0 };
+        let on = j < m && len > 0.0;
+        l[j] = if j < m { len } else { 0.0 };
+        x[j] = if on { dx / len } else { 0.0 };
+        y[j] = if on { dy / len } else { 0.0 };
+        z[j] = if on { dz / len } else { 0.0 };
+        unit[j] = j < m && len > MIN_CABLE_LENGTH;
     }
-    std::array::from_fn(|j| V3::new(x[j], y[j], z[j]))
+    let dir: [V3; MAX_M] = std::array::from_fn(|j| V3::new(x[j], y[j], z[j]));
+    CableGeometry { len: l, dir, units: std::array::from_fn(|j| if unit[j] { dir[j] } else { V3::zeros() }) }
 }
 
 /// [`cable_units`] for any scalar: the definition, which `cable_units_f64` follows bit for bit.

@@ -13,7 +13,7 @@
 //! that brings the cable to t_cmd at the step's end (`winch_rates`), within the speed limit
 //! v_max; a reset's winches hold the start pose at its static tensions, L0 = EA l / (EA + t). The step integrates the body and
 //! L0 together in `substeps` sub-steps, the tensions recomputed from the state at every stage.
-use super::{attachments_world, derivative, euler_step, rotation, Body, Platform};
+use super::{derivative_at, euler_step, pose_cables, Body, Platform, PoseCables};
 use crate::config::Integrator;
 use crate::env::allocation::MAX_M;
 use crate::env::robot::{Tensions, V3};
@@ -36,17 +36,20 @@ pub struct Winches {
 
 /// Each cable's length |a_j - x_j| and its rate of change l_j' = -u_j . x_j'.
 pub fn lengths_and_rates(b: &Body, r: &Platform) -> (Tensions, Tensions) {
-    let rot = rotation(&b.q);
-    let rb = attachments_world(&rot, r);
-    let w_world = rot * b.w;
+    lengths_and_rates_at(b, &pose_cables(b.p, &b.q, r), r)
+}
+
+/// [`lengths_and_rates`] from the body's pose cables (d_j = a_j - x_j, |d_j| and d_j / |d_j|
+/// already taken there).
+pub fn lengths_and_rates_at(b: &Body, c: &PoseCables, r: &Platform) -> (Tensions, Tensions) {
+    let w_world = c.rot * b.w;
     let (mut len, mut rate) = ([0.0; MAX_M], [0.0; MAX_M]);
     for j in 0..r.cables {
-        let d = r.anchors[j] - (b.p + rb[j]);
-        let l = d.norm();
+        let l = c.geo.len[j];
         len[j] = l;
         if l > 0.0 {
-            let x_dot: V3 = b.v + w_world.cross(&rb[j]);
-            rate[j] = -(d / l).dot(&x_dot);
+            let x_dot: V3 = b.v + w_world.cross(&c.rb[j]);
+            rate[j] = -c.geo.dir[j].dot(&x_dot);
         }
     }
     (len, rate)
@@ -63,7 +66,12 @@ pub fn cable_tension(len: f64, len_rate: f64, l0: f64, l0_rate: f64, ea: f64, da
 
 /// The cables' tensions at body state `b` with the winches at `w`.
 pub fn tensions(b: &Body, w: &Winches, e: &Elastic, r: &Platform) -> Tensions {
-    let (len, rate) = lengths_and_rates(b, r);
+    tensions_at(b, &pose_cables(b.p, &b.q, r), w, e, r)
+}
+
+/// [`tensions`] from the body's pose cables.
+pub fn tensions_at(b: &Body, c: &PoseCables, w: &Winches, e: &Elastic, r: &Platform) -> Tensions {
+    let (len, rate) = lengths_and_rates_at(b, c, r);
     let mut t = [0.0; MAX_M];
     for j in 0..r.cables {
         t[j] = cable_tension(len[j], rate[j], w.l0[j], w.rate[j], e.ea[j], e.damping[j]);
@@ -117,7 +125,11 @@ pub fn substep(b: &Body, w: &Winches, e: &Elastic, r: &Platform, h: f64) -> (Bod
     match r.base.integrator {
         Integrator::Euler => (euler_step(b, &tensions(b, w, e, r), r, h), advance_winches(w, h, r)),
         Integrator::Rk4 => {
-            let stage = |body: &Body, frac: f64| derivative(body, &tensions(body, &advance_winches(w, frac * h, r), e, r), r);
+            // The stage's pose cables serve both its tensions and its derivative.
+            let stage = |body: &Body, frac: f64| {
+                let c = pose_cables(body.p, &body.q, r);
+                derivative_at(body, &c, &tensions_at(body, &c, &advance_winches(w, frac * h, r), e, r), r)
+            };
             let k1 = stage(b, 0.0);
             let b2 = offset(b, &k1, 0.5 * h);
             let k2 = stage(&b2, 0.5);

@@ -24,7 +24,7 @@ pub mod pose;
 
 use super::allocation::{self, Allocation, Limits, Structure, MAX_M};
 use super::dynamics::{Params, MIN_CABLE_LENGTH};
-use super::robot::{Box3, Tensions, V3};
+use super::robot::{Box3, CableGeometry, Tensions, V3};
 use crate::config::{CableModel, Config, Integrator, Workspace};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion};
 
@@ -175,9 +175,30 @@ pub fn attachments_world(rot: &M3, r: &Platform) -> [V3; MAX_M] {
 
 /// Unit vectors from each attachment to its anchor (zero for a cable of zero length).
 pub fn cable_units(p: V3, rb: &[V3; MAX_M], r: &Platform) -> [V3; MAX_M] {
-    // x_j = p + R b_j, then a_j - x_j as before: `robot::unit_vectors` is this loop, vectorised.
+    cable_geometry(p, rb, r).units
+}
+
+/// The cables from x_j = p + R b_j to a_j (`robot::cable_geometry`: this file's loop over the
+/// cables, vectorised, bit for bit).
+fn cable_geometry(p: V3, rb: &[V3; MAX_M], r: &Platform) -> CableGeometry {
     let x: [V3; MAX_M] = std::array::from_fn(|j| p + rb[j]);
-    super::robot::unit_vectors(&r.anchors, &x, r.cables)
+    super::robot::cable_geometry(&r.anchors, &x, r.cables)
+}
+
+/// What a pose fixes of its cables: R, the attachments R b_j (world frame) and the lines to the
+/// anchors. One of these serves every quantity taken at the same pose (an elastic stage's
+/// tensions and its derivative).
+#[derive(Debug, Clone, Copy)]
+pub struct PoseCables {
+    pub rot: M3,
+    pub rb: [V3; MAX_M],
+    pub geo: CableGeometry,
+}
+
+pub fn pose_cables(p: V3, q: &Quaternion<f64>, r: &Platform) -> PoseCables {
+    let rot = rotation(q);
+    let rb = attachments_world(&rot, r);
+    PoseCables { rot, rb, geo: cable_geometry(p, &rb, r) }
 }
 
 /// [`cable_units`] as written before `robot::unit_vectors` (its tests hold the two together).
@@ -249,11 +270,17 @@ pub fn cable_wrench(p: V3, q: &Quaternion<f64>, t: &Tensions, r: &Platform) -> (
 }
 
 fn cable_wrench_rot(p: V3, rot: &M3, t: &Tensions, r: &Platform) -> (V3, V3) {
-    let cols = wrench_columns_rot(p, rot, r);
+    let rb = attachments_world(rot, r);
+    cable_wrench_of(&rb, &cable_units(p, &rb, r), t, r)
+}
+
+/// The cables' wrench from the attachments and unit vectors: column j (u_j, R b_j x u_j) times t_j,
+/// summed in cable order (`wrench_columns_rot`'s columns).
+fn cable_wrench_of(rb: &[V3; MAX_M], u: &[V3; MAX_M], t: &Tensions, r: &Platform) -> (V3, V3) {
     let (mut f, mut tau) = (V3::zeros(), V3::zeros());
     for j in 0..r.cables {
-        f += V3::new(cols[j][0], cols[j][1], cols[j][2]) * t[j];
-        tau += V3::new(cols[j][3], cols[j][4], cols[j][5]) * t[j];
+        f += u[j] * t[j];
+        tau += rb[j].cross(&u[j]) * t[j];
     }
     (f, tau)
 }
@@ -283,10 +310,14 @@ pub fn gyroscopic(w: V3, r: &Platform) -> V3 {
 
 /// The state's time derivative under constant tensions: (p', q', v', w').
 pub fn derivative(b: &Body, t: &Tensions, r: &Platform) -> (V3, Quaternion<f64>, V3, V3) {
-    let rot = rotation(&b.q);
-    let (f, tau) = cable_wrench_rot(b.p, &rot, t, r);
+    derivative_at(b, &pose_cables(b.p, &b.q, r), t, r)
+}
+
+/// [`derivative`] with the body's pose cables at hand.
+pub fn derivative_at(b: &Body, c: &PoseCables, t: &Tensions, r: &Platform) -> (V3, Quaternion<f64>, V3, V3) {
+    let (f, tau) = cable_wrench_of(&c.rb, &c.geo.units, t, r);
     let a = f / r.mass + r.gravity;
-    let dw = r.inertia_inv * (rot.transpose() * tau - gyroscopic(b.w, r));
+    let dw = r.inertia_inv * (c.rot.transpose() * tau - gyroscopic(b.w, r));
     let dq = b.q * Quaternion::from_parts(0.0, b.w) * 0.5;
     (b.v, dq, a, dw)
 }

@@ -174,10 +174,37 @@ pub fn cable_units_f64(p: V3, r: &Robot) -> [V3; MAX_M] {
 }
 
 /// The unit vectors from `from[j]` toward `to[j]` for the cables j < m, zero past m and for a
-/// cable of zero length (|d| <= `MIN_CABLE_LENGTH`): [`cable_geometry`]'s `units`.
+/// cable of zero length (|d| <= `MIN_CABLE_LENGTH`): [`cable_geometry`]'s `units` alone (the
+/// hot loop of every point-mass step: no lengths or directions to build and hand back).
 #[inline]
 pub fn unit_vectors(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
-    cable_geometry(to, from, m).units
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX (checked just above).
+        return unsafe { unit_vectors_avx(to, from, m) };
+    }
+    unit_vectors_body(to, from, m)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn unit_vectors_avx(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    unit_vectors_body(to, from, m)
+}
+
+#[inline(always)]
+fn unit_vectors_body(to: &[V3; MAX_M], from: &[V3; MAX_M], m: usize) -> [V3; MAX_M] {
+    let (mut x, mut y, mut z) = ([0.0; MAX_M], [0.0; MAX_M], [0.0; MAX_M]);
+    for j in 0..MAX_M {
+        let (a, b) = (&to[j], &from[j]);
+        let (dx, dy, dz) = (a.x - b.x, a.y - b.y, a.z - b.z);
+        let len = (dx * dx + dy * dy + dz * dz).sqrt();
+        let keep = j < m && len > MIN_CABLE_LENGTH;
+        x[j] = if keep { dx / len } else { 0.0 };
+        y[j] = if keep { dy / len } else { 0.0 };
+        z[j] = if keep { dz / len } else { 0.0 };
+    }
+    std::array::from_fn(|j| V3::new(x[j], y[j], z[j]))
 }
 
 /// The cables' lines d_j = to_j - from_j for j < m: their lengths, their directions d / |d| (zero

@@ -641,7 +641,7 @@ pub fn interior_optimum(a: &Structure, f: &[f64; MAX_N], lim: &Limits) -> Option
 /// monotone rounding: a residual within `FEAS_TOL` then passes the test whatever the scale.
 fn interior_optimum_in(a: &Structure, f: &[f64; MAX_N], lim: &Limits, sc: &mut Scales) -> Option<([f64; MAX_M], f64)> {
     let (t, residual) = interior_candidate(a, f, lim)?;
-    let sure = residual <= FEAS_TOL && a.a.iter().flatten().all(|x| x.abs() <= 1e150);
+    let sure = residual <= FEAS_TOL && a.a.iter().flatten().fold(true, |ok, x| ok & (x.abs() <= 1e150));
     (sure || residual <= FEAS_TOL * sc.scale()).then_some((t, residual))
 }
 

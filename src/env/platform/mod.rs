@@ -175,7 +175,8 @@ pub fn attachments_world(rot: &M3, r: &Platform) -> [V3; MAX_M] {
 
 /// Unit vectors from each attachment to its anchor (zero for a cable of zero length).
 pub fn cable_units(p: V3, rb: &[V3; MAX_M], r: &Platform) -> [V3; MAX_M] {
-    cable_geometry(p, rb, r).units
+    let x: [V3; MAX_M] = std::array::from_fn(|j| p + rb[j]);
+    super::robot::unit_vectors(&r.anchors, &x, r.cables)
 }
 
 /// The cables from x_j = p + R b_j to a_j (`robot::cable_geometry`: this file's loop over the

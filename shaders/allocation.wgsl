@@ -16,6 +16,15 @@ override ALLOC_M: u32 = 2u;
 const ALLOC_RANK_TOL: f32 = 1e-5;
 const ALLOC_KKT_TOL: f32 = 5e-6;
 const ALLOC_FEAS_TOL: f32 = 1e-5;
+// Phase 1's entering test, far below ALLOC_KKT_TOL: cable j leaves its bound when its gradient
+// a_j . r exceeds ALLOC_GRAD_TOL |a_j| scale. At ALLOC_KKT_TOL phase 1 stopped on feasible
+// wrenches with their residual still 2e-5 to 2e-4 of the force scale (the bound cables' columns
+// nearly orthogonal to r), flagging them infeasible: on the rigid platforms' PD trajectories 6
+// of 1.3e6 wrenches, each a halved wrench where the f64 reference applied the whole (1e-6 still
+// missed one; 3e-7 and 1e-7 none). A noise-level entry (the gradient's f32 error is ~3e-7 |a_j|
+// scale) is caught by the inward-move check after the solve, as in the f64 twin; the random
+// families' iteration counts are unchanged (tests/gpu_allocation.rs).
+const ALLOC_GRAD_TOL: f32 = 1e-7;
 
 // One problem: a[k][j] (row k < ALLOC_N, cable j < ALLOC_M), the wrench f (first ALLOC_N), limits.
 struct AllocProblem {
@@ -269,7 +278,7 @@ fn bounded_least_squares(pr: AllocProblem) -> Phase1 {
                 let movable = p.t_max[j] > p.t_min[j];
                 let w = dot8(cols[j], r, ALLOC_N);
                 let v = select(w, -w, bit(aset.upper, j));
-                let tol = ALLOC_KKT_TOL * sqrt(dot8(cols[j], cols[j], ALLOC_N)) * scale;
+                let tol = ALLOC_GRAD_TOL * sqrt(dot8(cols[j], cols[j], ALLOC_N)) * scale;
                 if (!bit(aset.free, j) & movable & (v > tol) & (v > best)) {
                     best = v;
                     entered = j;

@@ -8,8 +8,8 @@
 //! the worst case's is printed), accumulated over up to ~20 active-set steps that each keep
 //! A t = f only to that roundoff; and the kernel's stopping tolerance ALLOC_KKT_TOL, 5e-6 of the
 //! tension scale, which lets it stop that far from stationarity or leave a cable on a limit whose
-//! multiplier is within it. Together ~1e-4 of t_max at most; 6.5e-5 is seen, so 2e-4 leaves a
-//! factor 3. Residuals |A t - f| are compared within the same fraction of the force scale.
+//! multiplier is within it. Together ~1e-4 of t_max at most; 4.4e-6 is seen (6.5e-5 before phase
+//! 1's entering test, `ALLOC_GRAD_TOL`, was tightened), so 2e-4 leaves a wide margin. Residuals |A t - f| are compared within the same fraction of the force scale.
 //! Wrenches on the border of the reachable set (f64 residual within the f32 feasibility test's
 //! reach, 1e-4 of the force scale) may get either flag: counted (at most 1%), not failed.
 mod allocation_common;

@@ -1,7 +1,8 @@
 //! Rigid-platform configs: the shipped ones write every platform field and round-trip; bad
 //! platforms (non-positive inertia, attachments that do not match the anchors, a structure matrix
-//! rank-deficient everywhere in the start box, an unknown or unbuilt cable model, the gpu backend)
-//! are refused naming the field, and `cspr train` on them exits 2 with nothing written.
+//! rank-deficient everywhere in the start box, an unknown or unbuilt cable model) are refused
+//! naming the field, and `cspr train` on them exits 2 with nothing written; the gpu backend is
+//! accepted (env/gpu_platform).
 use cspr::config::Config;
 use std::process::Command;
 
@@ -93,7 +94,6 @@ fn bad_platforms_are_refused_naming_the_field() {
         ("platform-ipanema2-elastic.toml", "substeps", "sub_steps = 2", "sub_steps"),
         // The elastic section on an ideal-cable robot is refused, not ignored.
         ("platform-ipanema2-elastic.toml", "cable", "cable = \"ideal\"", "robot.elastic"),
-        ("platform-ipanema2.toml", "backend", "backend = \"gpu\"", "train.backend"),
         ("platform-ipanema2.toml", "action", "action = \"pd_accel_residual\"", "task.action"),
         // APG's exact Jacobians cover point masses only.
         ("platform-ipanema2.toml", "algorithm", "algorithm = \"apg\"", "train.algorithm"),
@@ -132,14 +132,5 @@ fn train_on_a_bad_platform_exits_2_and_writes_nothing() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("robot.inertia"), "{err}");
     assert!(!run.exists(), "the run directory was written");
-    // The gpu backend refuses a platform on the command line too.
-    let out = Command::new(env!("CARGO_BIN_EXE_cspr"))
-        .args(["eval", "--controller", "pd", "--episodes", "2", "--backend", "gpu", "--config"])
-        .arg(path("platform-ipanema2.toml"))
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("cpu backend only"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -3,7 +3,7 @@
 //! configs need not carry it; every shipped platform config writes every field.
 use serde::{Deserialize, Serialize};
 
-use super::{check_stability, require, ActionMode, CableModel, Backend, Bound, Config, PathKind, Reference, RobotConfig, TaskConfig};
+use super::{check_stability, require, ActionMode, CableModel, Bound, Config, PathKind, Reference, RobotConfig, TaskConfig};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -98,15 +98,11 @@ fn rank(cols: Vec<Vec<f64>>) -> usize {
 }
 
 impl Config {
-    /// A rigid platform's section, and what its env (`env/platform`, cpu only) runs.
+    /// A rigid platform's section, and what its envs (`env/platform`, `env/gpu_platform`) run.
     pub(super) fn validate_platform(&self) -> Result<(), String> {
         self.platform.validate(&self.robot, &self.task)?;
         if !self.robot.is_platform() {
             return Ok(());
-        }
-        if self.train.backend == Backend::Gpu || self.eval_backend() == Backend::Gpu {
-            let field = if self.train.backend == Backend::Gpu { "train.backend" } else { "eval.backend" };
-            return Err(format!("`{field}` = \"gpu\": rigid platforms (`robot.attachments`) run on the cpu backend only so far; set it to \"cpu\""));
         }
         if self.task.reference != PathKind::Point {
             return Err("`task.reference`: rigid platforms (`robot.attachments`) take pose targets only so far; use \"point\"".into());

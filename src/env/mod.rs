@@ -14,6 +14,7 @@ pub mod cpu;
 pub mod cpu_robot;
 pub mod dynamics;
 pub mod gpu;
+pub mod gpu_platform;
 pub mod gpu_robot;
 pub mod jacobian;
 pub mod platform;
@@ -183,11 +184,11 @@ pub fn lift_planar(v: &[[f64; 2]]) -> Vec<[f64; 3]> {
 
 /// Build the backend named by `backend` for `num_envs` environments.
 pub fn make_env(cfg: &Config, backend: Backend, num_envs: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
-    // A rigid platform (issue 28) runs env/platform on the cpu backend only.
+    // A rigid platform (issue 28): env/platform, or its WGSL twin.
     if cfg.robot.is_platform() {
         return match backend {
             Backend::Cpu => Ok(Box::new(platform::cpu::PlatformEnv::new(cfg, num_envs)?)),
-            Backend::Gpu => Err(crate::config::ConfigError::new("--backend", "rigid platforms (`robot.attachments`) run on the cpu backend only so far: use cpu").into()),
+            Backend::Gpu => Ok(Box::new(gpu_platform::GpuPlatformEnv::new(cfg, num_envs)?)),
         };
     }
     // A path runs on the general robot's code (the paper's robot included: the same equations),

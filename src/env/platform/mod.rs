@@ -16,8 +16,8 @@
 //!
 //! `elastic.rs`: elastic cables (a spring-damper per cable in series with its winch).
 //! `pose.rs`: the pose task on top (orientation draws, errors, the computed-torque PD, actions,
-//! observation, step); `cpu.rs`: `PlatformEnv`, the `cpu` backend. The gpu backend refuses
-//! platforms (`env::make_env`).
+//! observation, step); `cpu.rs`: `PlatformEnv`, the `cpu` backend. The `gpu` backend is
+//! `env::gpu_platform` (`shaders/platform.wgsl`, the same functions in f32).
 pub mod cpu;
 pub mod elastic;
 pub mod pose;

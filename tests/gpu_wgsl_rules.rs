@@ -232,3 +232,10 @@ fn the_robot_kernel_branches_on_no_uniform_alone() {
     let found = Analysis::uniform_branches(&parse(&src));
     assert!(found.is_empty(), "the robot program branches on uniforms alone (use select or a pipeline constant): {found:?}");
 }
+
+#[test]
+fn the_platform_kernel_branches_on_no_uniform_alone() {
+    // shaders/platform.wgsl after allocation.wgsl, as GpuPlatformEnv compiles them.
+    let found = Analysis::uniform_branches(&parse(&cspr::env::gpu_platform::program()));
+    assert!(found.is_empty(), "the platform program branches on uniforms alone (use select or a pipeline constant): {found:?}");
+}

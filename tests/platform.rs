@@ -350,7 +350,7 @@ fn eval_reports_the_pose_errors_of_the_reference() {
 }
 
 /// `cspr bench env --config` on a platform times the platform's own env (not a point mass on its
-/// anchors), and refuses the gpu backend.
+/// anchors), on either backend.
 #[test]
 fn bench_env_times_the_platform_itself() {
     use cspr::config::{Backend, Integrator};
@@ -359,6 +359,10 @@ fn bench_env_times_the_platform_itself() {
     let row = cspr::bench::env::bench_one(&cfg, Backend::Cpu, Integrator::Rk4, 8, 3).unwrap();
     assert!(row.adapter.contains("rigid platform") && row.adapter.contains("8 cables"), "{}", row.adapter);
     assert!(row.env_steps_per_s > 0.0 && row.kernel_env_steps_per_s.is_none());
-    let err = cspr::bench::env::bench_one(&cfg, Backend::Gpu, Integrator::Rk4, 8, 3).err().expect("gpu refused");
-    assert!(format!("{err:#}").contains("cpu backend only"), "{err:#}");
+    // The gpu row where an adapter is found (tests/gpu_platform.rs holds the kernel).
+    if cspr::gpu::GpuContext::shared().is_ok() {
+        let row = cspr::bench::env::bench_one(&cfg, Backend::Gpu, Integrator::Rk4, 8, 3).unwrap();
+        assert!(row.adapter.contains("rigid platform") && row.adapter.contains("8 cables"), "{}", row.adapter);
+        assert!(row.env_steps_per_s > 0.0 && row.kernel_env_steps_per_s.is_none());
+    }
 }

@@ -298,14 +298,21 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
     cfg.task.integrator = integrator;
     let steps = steps.max(1);
     if cfg.robot.is_platform() {
-        // A rigid platform (env/platform): the whole step of its cpu env; it has no kernel of its
-        // own to time apart, and no gpu backend (make_env refuses it).
-        anyhow::ensure!(backend == Backend::Cpu, "rigid platforms (`robot.attachments`) run on the cpu backend only so far: use --backend cpu");
-        let full = time_full(&mut crate::env::platform::cpu::PlatformEnv::new(&cfg, envs)?, steps)?;
+        // A rigid platform: the whole step of its env (env/platform on the cpu, the platform
+        // kernel on the gpu); neither has a kernel-only path to time apart.
         let dim = if cfg.robot.dim() == 2 { "planar" } else { "spatial" };
+        let what = format!("{dim} rigid platform, {} cables", cfg.robot.cables());
+        let (full, adapter) = match backend {
+            Backend::Cpu => (time_full(&mut crate::env::platform::cpu::PlatformEnv::new(&cfg, envs)?, steps)?, format!("cpu (f64 reference, 1 thread, {what})")),
+            Backend::Gpu => {
+                let ctx = GpuContext::shared()?;
+                let mut env = crate::env::gpu_platform::GpuPlatformEnv::with_context(ctx.clone(), &cfg, envs)?;
+                (time_full(&mut env, steps)?, format!("{} ({what})", ctx.adapter_name()))
+            }
+        };
         return Ok(BenchRow {
             backend,
-            adapter: format!("cpu (f64 reference, 1 thread, {dim} rigid platform, {} cables)", cfg.robot.cables()),
+            adapter,
             integrator,
             envs,
             steps,
@@ -313,7 +320,7 @@ pub fn bench_one(cfg: &Config, backend: Backend, integrator: Integrator, envs: u
             kernel_env_steps_per_s: None,
             kernel_steps_per_dispatch: None,
             workgroup_size: None,
-            mapped: None,
+            mapped: (backend == Backend::Gpu).then_some(false),
             env_steps_per_s_idle_est: full.1,
             kernel_env_steps_per_s_idle_est: None,
             loadavg: loadavg(),

@@ -18,13 +18,14 @@ const ALLOC_KKT_TOL: f32 = 5e-6;
 const ALLOC_FEAS_TOL: f32 = 1e-5;
 // Phase 1's entering test, far below ALLOC_KKT_TOL: cable j leaves its bound when its gradient
 // a_j . r exceeds ALLOC_GRAD_TOL |a_j| scale. At ALLOC_KKT_TOL phase 1 stopped on feasible
-// wrenches with their residual still 2e-5 to 2e-4 of the force scale (the bound cables' columns
-// nearly orthogonal to r), flagging them infeasible: on the rigid platforms' PD trajectories 6
-// of 1.3e6 wrenches, each a halved wrench where the f64 reference applied the whole (1e-6 still
-// missed one; 3e-7 and 1e-7 none). A noise-level entry (the gradient's f32 error is ~3e-7 |a_j|
-// scale) is caught by the inward-move check after the solve, as in the f64 twin; the random
-// families' iteration counts are unchanged (tests/gpu_allocation.rs).
-const ALLOC_GRAD_TOL: f32 = 1e-7;
+// wrenches with their residual still 1e-5 to 2e-4 of the force scale (the bound cables' columns
+// nearly orthogonal to r), flagging them infeasible: the rigid platforms' PD then applied a halved
+// wrench where the f64 reference applied the whole (tests/gpu_platform.rs). Measured on 2.7e6
+// wrenches of the platforms' PD paths and on tests/gpu_allocation.rs's families: 1e-7 still
+// misses 1 in 6.7e5 (IPAnema 2 with a full inertia tensor), 3e-8 none; 1e-8 cycles to the
+// iteration bound on a random 3 x 6 case, 0 on 285 in 6.7e5 (noise-level gradients, the f32
+// error of a_j . r being ~1e-7 |a_j| scale, entering and leaving in turn).
+const ALLOC_GRAD_TOL: f32 = 3e-8;
 
 // One problem: a[k][j] (row k < ALLOC_N, cable j < ALLOC_M), the wrench f (first ALLOC_N), limits.
 struct AllocProblem {

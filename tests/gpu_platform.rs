@@ -10,23 +10,28 @@
 //! compared one step at a time, the CPU put on the GPU's state before each step (the chaotic
 //! growth of a free swing is the physics', not the port's).
 //!
-//! Border steps. The reference's PD (`pose::pd_tensions`) applies its wrench where the limits
+//! Parting steps. The reference's PD (`pose::pd_tensions`) applies its wrench where the limits
 //! allow it, else the largest share 1/2, 1/4, ... of its dynamic part that they allow: the
 //! tensions jump where a wrench crosses the boundary of the feasible set. The f64 allocation
 //! calls a wrench feasible with a residual up to 1e-11 of the force scale, the f32 one up to
 //! 1e-5 (its roundoff is ~1e-7 of it: a tighter test would flag feasible wrenches); a wrench
 //! infeasible by less than that is applied whole on the GPU and halved on the CPU, and the two
-//! trajectories part there. Which steps those are is decided here in f64 on the CPU's state (a
-//! wrench of the PD's sequence, or the static wrench of `residual`, infeasible by at most 2e-5 of
-//! the scale), so the exemption is exact: an environment is held to the tolerance until its first
-//! border step, and the infeasible flag may differ at border steps only. Per-step resynchronised
-//! runs found every one-step deviation above 1e-6 m at such a step (the rest: 1e-7 m ideal,
-//! 1e-6 m elastic). The unholdable targets of KNTU (the PD saturated for the whole episode,
-//! sliding along the boundary) and long saturated moves meet them; the counts are printed.
+//! trajectories part there. So do two states a rounding apart on either side of such a jump,
+//! a wrench feasible by a margin below f32's reach (the f32 tensions then jump, `JUMP_N`), and,
+//! with elastic cables, a wrench no tension set gives (its nearest tensions need not be unique,
+//! and the winches follow the tensions). Which steps those are is decided in f64 on both
+//! backends' states (`parting`): an environment is held to the tolerance until its first
+//! parting step, and the infeasible flag may differ at parting steps only. Per-step
+//! resynchronised runs found every one-step deviation above 1e-6 m at such a step (the rest:
+//! 1e-7 m on ideal cables, 1e-6 m on elastic ones). The unholdable targets of KNTU (the PD
+//! saturated for the whole episode, sliding along the boundary) and long saturated moves meet
+//! them; the counts are printed.
 //!
-//! That the tolerances bite: with the gyroscopic term dropped from the kernel's Newton-Euler
-//! equation, IPAnema 2 under the PD parts from the reference by MUT_GYRO; with the elastic
-//! cables' damper dropped, by MUT_DAMPER (measured once by editing the kernel).
+//! That the tolerances bite (measured once by editing the kernel): with the gyroscopic term
+//! dropped from Newton-Euler, IPAnema 2 with a full inertia tensor under the PD fails at step 9
+//! (1.03e-4 rad, no infeasible step yet; the shipped inertias make the term vanish, hence that
+//! test); with the elastic cables' damper dropped, IPAnema 2 elastic fails at step 3 (1.06e-3 m)
+//! and KNTU elastic at step 1 (1.75e-4 m).
 mod gpu_common;
 
 use cspr::config::{ActionMode, Config, Integrator, Workspace};
@@ -50,6 +55,9 @@ const TOL_Q: f64 = 1e-4;
 /// The f32 allocation's feasibility tolerance (`ALLOC_FEAS_TOL`, of the force scale), doubled:
 /// the GPU's state is a roundoff away from the CPU's on which border steps are decided.
 const F32_FEASIBLE: f64 = 2e-5;
+/// Commanded tensions further apart than this (N) are another choice of the reference's
+/// sequence, not rounding (the f32 allocation's tensions are within 2e-4 of t_max: 0.04 N).
+const JUMP_N: f64 = 2.0;
 
 fn config(name: &str) -> Config {
     let path = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs")).join(format!("{name}.toml"));
@@ -163,7 +171,11 @@ fn pair(name: &str, cfg: &Config) -> Option<(GpuPlatformEnv, PlatformEnv)> {
 /// environment within (TOL_P, TOL_Q) up to its first parting step or, with `tol_all`, 99% of
 /// them within it and all within `tol_all` (m and rad).
 fn closed_loop(name: &str, drive: Drive, tol_all: Option<f64>) {
-    let cfg = config(name);
+    closed_loop_of(name, &config(name), drive, tol_all)
+}
+
+fn closed_loop_of(name: &str, cfg: &Config, drive: Drive, tol_all: Option<f64>) {
+    let cfg = cfg.clone();
     let Some((mut g, mut c)) = pair(name, &cfg) else { return };
     let set = cspr::eval::EvalSet::from_config(&cfg, N, cfg.eval.seed);
     let og = g.reset_to3(&set.starts3, &set.targets3).unwrap();
@@ -183,10 +195,18 @@ fn closed_loop(name: &str, drive: Drive, tol_all: Option<f64>) {
         let (before, before_g) = (c.states().to_vec(), g.states());
         let (a, b) = both(&mut g, &mut c, drive, &cfg, &smooth_actions(k, m));
         let d = devs(&g, &c);
+        let (sg, sc) = (g.snapshot().unwrap(), c.snapshot().unwrap());
+        let sw = sg.state.len() / N;
         for i in 0..N {
             assert_eq!(a.flags[i] & !FLAG_INFEASIBLE, b.flags[i] & !FLAG_INFEASIBLE, "{name} {drive:?}: flags of env {i} at step {k}");
             let flagged = (a.flags[i] | b.flags[i]) & FLAG_INFEASIBLE != 0;
-            let at_border = flagged && parting(drive, &before[i], &before_g[i], &r, &cfg);
+            // The commanded tensions (t_prev, snapshot floats 23..) apart by more than the states'
+            // deviation explains (elastic IPAnema 2: up to 0.4 N from 1e-3 m/s through Kd): the
+            // f32 allocation took another wrench of the PD's sequence, one that f64 calls feasible
+            // with a margin below f32's reach (its phase 1 left 1.2e-5 of the scale where f64's
+            // reached 0, once in 6.4e4 env-steps of IPAnema 2 with a full inertia tensor).
+            let jump = (23..23 + m).map(|x| (sg.state[i * sw + x] - sc.state[i * sw + x]).abs()).fold(0.0, f64::max) > JUMP_N;
+            let at_border = flagged && (jump || parting(drive, &before[i], &before_g[i], &r, &cfg));
             if parted[i].is_none() && (a.flags[i] ^ b.flags[i]) & FLAG_INFEASIBLE != 0 {
                 toggles += 1;
                 assert!(at_border, "{name} {drive:?}: the infeasible flag of env {i} differs at step {k}, not a parting step");
@@ -270,6 +290,23 @@ fn kntu_planar_elastic_tracks_the_reference_over_an_episode() {
     closed_loop("platform-kntu-planar-elastic", Drive::Actions, None);
 }
 
+/// The shipped platforms' inertias make the gyroscopic term w x I w vanish (IPAnema 2's is
+/// isotropic, KNTU turns about z alone): IPAnema 2 with a full inertia tensor (principal moments
+/// apart, products of inertia) exercises it, in the dynamics and in the PD's torque.
+fn anisotropic(name: &str) -> Config {
+    let mut cfg = config(name);
+    cfg.robot.inertia = vec![0.6, 1.0, 1.5, 0.05, -0.04, 0.03];
+    cfg.validate().unwrap();
+    cfg
+}
+
+#[test]
+fn ipanema2_with_a_full_inertia_tensor_tracks_the_reference() {
+    closed_loop_of("platform-ipanema2, full inertia", &anisotropic("platform-ipanema2"), Drive::Pd, None);
+    closed_loop_of("platform-ipanema2, full inertia", &anisotropic("platform-ipanema2"), Drive::Actions, None);
+    closed_loop_of("platform-ipanema2-elastic, full inertia", &anisotropic("platform-ipanema2-elastic"), Drive::Pd, Some(1e-3));
+}
+
 /// IPAnema 2's elastic cables (EA / L0 = 25 kN/m on 4 m cables) turn the f32 rounding of their
 /// lengths (2.4e-7 m) into ~0.01 N a cable at every stage, 6e-5 rad/s of angular velocity a
 /// step (ideal cables: 8e-7): 2e-5 m and 2e-5 rad typical over the episode. On a long saturated
@@ -296,7 +333,7 @@ fn one_step(label: &str, cfg: &Config, drive: Drive, seed: u64) {
     // One step's f32 rounding: 1e-7 m measured on ideal cables, 1e-6 m on elastic ones (their
     // stiffness times the rounding of the lengths); a factor 10 above.
     let tol_p = if r.elastic.is_some() { 1e-5 } else { 1e-6 };
-    let (mut wp, mut wq, mut wv, mut borders, mut invalid) = (0.0f64, 0.0f64, 0.0f64, 0usize, 0usize);
+    let (mut wp, mut wq, mut wv, mut borders, mut jumps, mut invalid) = (0.0f64, 0.0f64, 0.0f64, 0usize, 0usize, 0usize);
     for k in 0..STEPS_OPEN {
         c.restore(&g.snapshot().unwrap()).unwrap();
         let before = c.states().to_vec();
@@ -321,6 +358,12 @@ fn one_step(label: &str, cfg: &Config, drive: Drive, seed: u64) {
                 keep[i] = false;
                 continue;
             }
+            // Another wrench of the sequence taken by f32 (module doc): rare, or a defect.
+            if flagged && (23..23 + m).map(|x| (sg.state[i * w + x] - sc.state[i * w + x]).abs()).fold(0.0, f64::max) > JUMP_N {
+                jumps += 1;
+                keep[i] = false;
+                continue;
+            }
             assert!(a.flags[i] == b.flags[i], "{label}: the infeasible flag of env {i} differs at step {k}, not a parting step");
             // v and w: snapshot floats 7..13.
             let dv = (7..13).map(|x| (sg.state[i * w + x] - sc.state[i * w + x]).abs()).fold(0.0, f64::max);
@@ -338,10 +381,11 @@ fn one_step(label: &str, cfg: &Config, drive: Drive, seed: u64) {
         obs_agree(label, &a.obs, &b.obs, &r, &keep, 30.0 * tol_p as f32, acc_tol);
     }
     assert!(wp <= tol_p && wq <= 10.0 * tol_p && wv <= 1e-3, "{label}: one step deviates by {wp:.2e} m, {wq:.2e} rad, {wv:.2e} m/s or rad/s");
+    assert!(jumps <= N * STEPS_OPEN / 1000, "{label}: the f32 allocation took another wrench of the sequence on {jumps} env-steps");
     if drive == Drive::Tensions {
         assert!(invalid > 0, "{label}: no NaN tension drawn");
     }
-    println!("{label}: one step within {wp:.2e} m, {wq:.2e} rad, {wv:.2e} (m or rad)/s over {STEPS_OPEN} steps of {N} envs; {borders} parting steps skipped, {invalid} invalid inputs flagged alike");
+    println!("{label}: one step within {wp:.2e} m, {wq:.2e} rad, {wv:.2e} (m or rad)/s over {STEPS_OPEN} steps of {N} envs; {borders} parting steps and {jumps} other choices of f32 skipped, {invalid} invalid inputs flagged alike");
 }
 
 #[test]
@@ -356,6 +400,7 @@ fn the_open_loop_step_is_the_references_step() {
         one_step(&format!("{name} tensions"), &base, Drive::Tensions, 6);
         one_step(&format!("{name} pd"), &base, Drive::Pd, 7);
     }
+    one_step("platform-ipanema2 full inertia tensions", &anisotropic("platform-ipanema2"), Drive::Tensions, 8);
 }
 
 #[test]

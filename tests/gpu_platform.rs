@@ -582,3 +582,33 @@ fn the_rust_structs_are_the_kernels_layout() {
         assert_eq!(w.1 as usize, off, "PlatformRow.{name}");
     }
 }
+
+/// Every `pub fn` of the reference that a step runs has its WGSL twin by name (or the one named
+/// here); the rest are the host's (resets, draws, the observation, reports). No GPU needed.
+#[test]
+fn wgsl_mirrors_the_reference_name_for_name() {
+    let src = cspr::env::gpu_platform::program();
+    let module = wgpu::naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}", e.emit_to_string(&src)));
+    let mut have: Vec<String> = module.functions.iter().filter_map(|(_, f)| f.name.clone()).collect();
+    have.extend(module.entry_points.iter().map(|e| e.name.clone()));
+    // Rust name -> WGSL name where they differ (the WGSL returns what several Rust functions do).
+    let renamed = [("attachments_world", "cable_units"), ("wrench_columns", "cable_units"), ("active_rows", "wrench_row"), ("wrench_for", "with_wrench"), ("cable_wrench", "cable_wrench_rot"), ("allocate_wrench", "with_wrench"), ("accelerations", "derivative"), ("orientation_error", "scaled_axis"), ("compensating_tensions", "action_tensions"), ("tensions", "action_tensions"), ("step", "platform_step_main"), ("step_tensions", "platform_step_main"), ("advance", "platform_step_main"), ("substep", "elastic_substep"), ("pd_tensions_ctrl", "pd_tensions")];
+    let host_only = [
+        "from_config", "wrench_rows", "t_half", "at_rest", "orientation", "holdable", "energy", "angular_momentum", "orientation_for", "target_orientation", "start_orientation", "holdable_target",
+        "theta", "pose_error", "obs_dim", "observation", "acting_tensions", "start_state", "sample_pair", "point_mass", "reset_state", "quat", "pose_report", "length_for_tension", "winches_at_rest",
+    ];
+    let mut missing = vec![];
+    for (file, text) in [
+        ("mod.rs", include_str!("../src/env/platform/mod.rs")),
+        ("pose.rs", include_str!("../src/env/platform/pose.rs")),
+        ("elastic.rs", include_str!("../src/env/platform/elastic.rs")),
+    ] {
+        for f in text.lines().filter_map(|l| l.trim_start().strip_prefix("pub fn ")).map(|r| r.split(['(', '<']).next().unwrap_or("")) {
+            let want = renamed.iter().find(|(r, _)| *r == f).map_or(f, |(_, w)| *w);
+            if !host_only.contains(&f) && !have.iter().any(|h| h == want) {
+                missing.push(format!("{file}: {f}"));
+            }
+        }
+    }
+    assert!(missing.is_empty(), "functions of env/platform without a WGSL twin: {missing:?}");
+}

@@ -1,5 +1,5 @@
 //! The `gpu` backend of rigid-platform robots (`env/platform` in WGSL, `shaders/platform.wgsl`
-//! after `shaders/allocation.wgsl`): one invocation steps one environment; planar or spatial,
+//! and `platform_elastic.wgsl` after `shaders/allocation.wgsl`): one invocation steps one environment; planar or spatial,
 //! the cable count, the cable model and its sub-steps, the integrator and every mode are pipeline
 //! constants. `PlatformEnv` (the cpu backend) is the contract.
 //!
@@ -20,8 +20,9 @@ use bytemuck::Zeroable;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-/// The kernel's source: the allocation, then the platform's step.
+/// The kernel's source: the allocation, then the platform's step and its elastic cables.
 pub const PLATFORM_WGSL: &str = include_str!("../../shaders/platform.wgsl");
+pub const PLATFORM_ELASTIC_WGSL: &str = include_str!("../../shaders/platform_elastic.wgsl");
 const WG: u32 = 64;
 
 mod layout;
@@ -112,7 +113,7 @@ impl GpuPlatformEnv {
                 wgpu::BindGroupEntry { binding: 3, resource: tension_buf.as_entire_binding() },
             ],
         });
-        let module = ctx.validated("compiling shaders/{allocation,platform}.wgsl", || {
+        let module = ctx.validated("compiling shaders/{allocation,platform,platform_elastic}.wgsl", || {
             dev.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("cspr platform shaders"), source: wgpu::ShaderSource::Wgsl(program().into()) })
         })?;
         ctx.queue.write_buffer(&params_buf, 0, bytemuck::bytes_of(&gp));
@@ -315,9 +316,9 @@ impl GpuPlatformEnv {
     }
 }
 
-/// The program `GpuPlatformEnv` compiles: allocation.wgsl, then platform.wgsl.
+/// The program `GpuPlatformEnv` compiles: allocation.wgsl, platform.wgsl, platform_elastic.wgsl.
 pub fn program() -> String {
-    format!("{ALLOCATION_WGSL}\n// ---- platform.wgsl ----\n{PLATFORM_WGSL}")
+    format!("{ALLOCATION_WGSL}\n// ---- platform.wgsl ----\n{PLATFORM_WGSL}\n// ---- platform_elastic.wgsl ----\n{PLATFORM_ELASTIC_WGSL}")
 }
 
 impl BatchedEnv for GpuPlatformEnv {

@@ -2,9 +2,10 @@
 //! undamped cables with the winches stopped, a cable that only pulls (slack below zero tension,
 //! the damper never pushing), a reset's winches holding the start pose, the winch bringing a cable
 //! to its commanded tension within a step (or moving at its speed limit), the stability check's
-//! sub-step count (the step it names is stable in simulation and one fewer is not), the PD
-//! reaching holdable poses with every cable taut at rest, RK4's order in the sub-step, and the
-//! env's snapshot carrying the winches.
+//! sub-step count (the step it names is stable in simulation and one fewer is not), RK4's order
+//! in the sub-step, the env's snapshot carrying the winches, bad input, and the observation's and
+//! rollout's decoding. (The PD reaching holdable poses on elastic cables, every cable taut at
+//! rest: tests/platform.rs.)
 #![allow(clippy::needless_range_loop)]
 use cspr::config::{check_stability, Config, Integrator};
 use cspr::env::allocation::MAX_M;
@@ -263,40 +264,6 @@ fn rk4_converges_at_order_four_in_the_sub_step() {
 }
 
 #[test]
-fn the_pd_reaches_holdable_poses_with_every_cable_taut() {
-    for name in ELASTIC {
-        let cfg = config(name);
-        let r = Platform::from_config(&cfg).unwrap();
-        let gains = cspr::env::control::PdGains::from_config(&cfg.control);
-        let (mut reached, mut holdable) = (0, 0);
-        for env in 0..12 {
-            let mut s = pose::reset_state(7, env, 0, &r);
-            if !pose::holdable_target(s.target_p, &r, 0.0) {
-                continue;
-            }
-            holdable += 1;
-            let mut low = f64::INFINITY;
-            for k in 0..2000 {
-                let al = pose::pd_tensions(&s, &r, &gains);
-                let res = pose::advance(&mut s, &al.t, &r);
-                if k >= 1800 {
-                    low = low.min(res.tension[..r.cables].iter().copied().fold(f64::INFINITY, f64::min));
-                }
-            }
-            let (e, a) = ((s.target_p - s.body.p).norm(), angle_between(&s.body.orientation(), &s.target_q));
-            assert!(low > 0.0, "{name} env {env}: a cable slack at rest ({low} N)");
-            if e < 1e-3 && a < r.angle_tolerance {
-                reached += 1;
-            } else {
-                println!("{name} env {env}: {:.3} mm, {:.4} deg", e * 1e3, a.to_degrees());
-            }
-        }
-        assert!(holdable >= 8, "{name}: {holdable} holdable of 12");
-        assert_eq!(reached, holdable, "{name}: reached {reached} of {holdable}");
-    }
-}
-
-#[test]
 fn the_snapshot_carries_the_winches() {
     let cfg = config("platform-ipanema2-elastic.toml");
     let mut env = PlatformEnv::new(&cfg, 3).unwrap();
@@ -315,4 +282,89 @@ fn the_snapshot_carries_the_winches() {
     assert!(at_snapshot.iter().all(|s| s.winches.rate.iter().any(|&x| x != 0.0)));
     let b: Vec<_> = (0..20).map(|_| other.step(Input::Actions(&act)).unwrap().obs.clone()).collect();
     assert_eq!(a, b);
+}
+
+#[test]
+fn a_stiffness_the_step_cannot_integrate_exits_2_with_nothing_written() {
+    let dir = std::env::temp_dir().join(format!("cspr-elastic-bad-{}", std::process::id()));
+    let run = dir.join("run");
+    let cfg = format!("{}/configs/platform-ipanema2-elastic.toml", env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["train", "--config", &cfg, "--set", "robot.elastic.ea=1e6", "--out"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("set `robot.elastic.substeps` = 2"), "{err}");
+    assert!(!run.exists(), "the run directory was written");
+    // A misspelt field of the elastic section is named, through --set as in a file.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["eval", "--controller", "pd", "--episodes", "2", "--config", &cfg, "--set", "robot.elastic.stiffness=1e5"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("stiffness"), "{err}");
+    // The elastic section on an ideal robot, through --set: refused, naming it.
+    let ideal = format!("{}/configs/platform-ipanema2.toml", env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cspr"))
+        .args(["eval", "--controller", "pd", "--episodes", "2", "--config", &ideal, "--set", "robot.elastic.ea=2e5"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("robot.elastic"), "{err}");
+}
+
+#[test]
+fn the_observation_decodes_to_the_state() {
+    // `pose::decode_observation` inverts `pose::observation` (what `cspr rollout` writes).
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    for name in ["platform-kntu-planar.toml", "platform-ipanema2-elastic.toml"] {
+        let r = platform(name);
+        for env in 0..5 {
+            let mut s = pose::reset_state(9, env, 0, &r);
+            for _ in 0..30 {
+                let a: Vec<f64> = (0..r.cables).map(|_| rng.random_range(-0.5..0.5)).collect();
+                pose::step(&mut s, &a, &r);
+            }
+            let t = pose::acting_tensions(&s, &r);
+            let mut o = Vec::new();
+            pose::observation(&s, &r, &t, &mut o);
+            let d = pose::decode_observation(&o, &r);
+            let (a, _) = pf::accelerations(&s.body, &t, &r);
+            assert!((d.p - s.body.p).norm() < 1e-12 && (d.v - s.body.v).norm() < 1e-12 && (d.a - a).norm() < 1e-9, "{name}");
+            assert!((d.w - s.body.w).norm() < 1e-12, "{name}: w");
+            assert!(angle_between(&d.q, &s.body.orientation()) < 1e-9, "{name}: orientation off by {}", angle_between(&d.q, &s.body.orientation()));
+            assert!(angle_between(&d.target_q, &s.target_q) < 1e-9 && (d.target_p - s.target_p).norm() < 1e-12, "{name}: target");
+        }
+    }
+}
+
+#[test]
+fn a_platform_rollout_writes_its_pose() {
+    // `cspr rollout` on the elastic IPAnema 2 under the PD: the CSV's columns are the platform's
+    // (quaternion, body angular velocity, orientation error) and its rows are the reference's
+    // own states (`pose::advance` with `pose::pd_tensions`, f32 observation rounding aside).
+    let cfg = config("platform-ipanema2-elastic.toml");
+    let r = Platform::from_config(&cfg).unwrap();
+    let (start, target) = ([1.4, 0.3, -0.5], [1.6, -0.2, 0.4]);
+    let rows = cspr::rollout::rollout(&cfg, cspr::config::Backend::Cpu, &start, &target, 300, &cspr::rollout::Drive::Pd(&cfg.control)).unwrap();
+    let mut s = pose::start_state(V3::from(start), V3::from(target), 0, &r);
+    let gains = cspr::env::control::PdGains::from_config(&cfg.control);
+    for row in &rows {
+        let al = pose::pd_tensions(&s, &r, &gains);
+        pose::advance(&mut s, &al.t, &r);
+        let c = row.pose.expect("a platform row has pose columns");
+        let q = UQ::new_normalize(nalgebra::Quaternion::new(c.q[0], c.q[1], c.q[2], c.q[3]));
+        assert!((row.p - s.body.p).norm() < 1e-5, "step {}: {:?} vs {:?}", row.step, row.p, s.body.p);
+        assert!(angle_between(&q, &s.body.orientation()) < 1e-5, "step {}", row.step);
+        assert!((c.angle_error_deg - angle_between(&s.body.orientation(), &s.target_q).to_degrees()).abs() < 1e-3, "step {}", row.step);
+    }
+    let out = std::env::temp_dir().join(format!("cspr-platform-rollout-{}.csv", std::process::id()));
+    cspr::rollout::write_csv(&rows, 3, &out).unwrap();
+    let header = std::fs::read_to_string(&out).unwrap().lines().next().unwrap().to_string();
+    assert!(header.starts_with("step,time,x,y,z,vx,vy,vz,ax,ay,az,qw,qx,qy,qz,wx,wy,wz,angle_error_deg,t1,"), "{header}");
+    std::fs::remove_file(&out).unwrap();
 }

@@ -595,7 +595,7 @@ fn wgsl_mirrors_the_reference_name_for_name() {
     let renamed = [("attachments_world", "cable_units"), ("wrench_columns", "cable_units"), ("active_rows", "wrench_row"), ("wrench_for", "with_wrench"), ("cable_wrench", "cable_wrench_rot"), ("allocate_wrench", "with_wrench"), ("accelerations", "derivative"), ("orientation_error", "scaled_axis"), ("compensating_tensions", "action_tensions"), ("tensions", "action_tensions"), ("step", "platform_step_main"), ("step_tensions", "platform_step_main"), ("advance", "platform_step_main"), ("substep", "elastic_substep"), ("pd_tensions_ctrl", "pd_tensions")];
     let host_only = [
         "from_config", "wrench_rows", "t_half", "at_rest", "orientation", "holdable", "energy", "angular_momentum", "orientation_for", "target_orientation", "start_orientation", "holdable_target",
-        "theta", "pose_error", "obs_dim", "observation", "acting_tensions", "start_state", "sample_pair", "point_mass", "reset_state", "quat", "pose_report", "length_for_tension", "winches_at_rest",
+        "theta", "pose_error", "obs_dim", "observation", "acting_tensions", "start_state", "sample_pair", "point_mass", "reset_state", "quat", "pose_report", "length_for_tension", "winches_at_rest", "decode_observation",
     ];
     let mut missing = vec![];
     for (file, text) in [

@@ -152,7 +152,7 @@ impl RobotConfig {
             && self.t_max.get(0) == self.t_max.get(1)
     }
 
-    /// A rigid platform (attachments given): runs `env/platform`, cpu backend only.
+    /// A rigid platform (attachments given): runs `env/platform` (cpu) or `env/gpu_platform` (gpu).
     pub fn is_platform(&self) -> bool {
         !self.attachments.is_empty()
     }

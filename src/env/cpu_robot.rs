@@ -193,12 +193,9 @@ impl RobotEnv {
     /// its sensor's first reading.
     fn begin_plant(&mut self, i: usize) {
         let Some(p) = &mut self.perturb else { return };
-        let s = &self.states[i];
         let seed = perturb::stream_seed(p.cfg.seed, self.seed);
-        let plant = perturb::draw(&p.cfg, &self.r, seed, i as u32, s.episode);
-        let n = perturb::noise(&p.cfg, seed, i as u32, s.episode, s.step, self.r.dim);
-        let sensor = perturb::start_sensor(s, n, &p.cfg);
-        p.actuators[i] = Actuator::new(&p.model);
+        let (plant, actuator, sensor) = perturb::begin(&p.cfg, &p.model, &self.r, &self.states[i], seed, i as u32);
+        p.actuators[i] = actuator;
         p.t_cmd[i] = [0.0; MAX_M];
         if p.plants.len() <= i {
             p.plants.resize(i + 1, plant);
@@ -335,17 +332,7 @@ fn nominal_step(drive: Drive<'_>, i: usize, s: &mut RState, r: &Robot, next: &mu
 fn perturbed_step(p: &mut Perturbed, reset_seed: u64, drive: Drive<'_>, i: usize, s: &mut RState, r: &Robot, next: &mut dyn FnMut(&mut RState)) -> robot::RStepResult {
     let seen = perturb::view(s, &perturb::seen(&p.sensors[i]));
     let (t_cmd, infeasible, bad) = match drive {
-        Drive::Actions(data, w) => {
-            let raw = inputs(data, w, i);
-            let (mut a, mut bad) = ([0.0; MAX_M], false);
-            for k in 0..w {
-                let (v, b) = super::dynamics::sanitize_action(raw[k]);
-                a[k] = v;
-                bad |= b;
-            }
-            let (t, infeasible) = robot::tensions(&a[..w], &seen, r);
-            (t, infeasible, bad)
-        }
+        Drive::Actions(data, w) => perturb::command_from_actions(&inputs(data, w, i)[..w], &seen, r),
         Drive::Tensions(data, w) => {
             let (t, bad) = perturb::command_from_tensions(&inputs(data, w, i)[..w], r);
             (t, false, bad)
@@ -355,15 +342,11 @@ fn perturbed_step(p: &mut Perturbed, reset_seed: u64, drive: Drive<'_>, i: usize
             (al.t, !al.feasible, false)
         }
     };
-    let plant = p.plants[i];
-    let applied = perturb::actuate(&mut p.actuators[i], &t_cmd, &p.model, &plant);
-    let mut res = robot::step_tensions_with(s, &applied, &plant.robot, next);
+    let seed = perturb::stream_seed(p.cfg.seed, reset_seed);
+    let mut res = perturb::close_loop(&mut p.actuators[i], &mut p.sensors[i], s, &t_cmd, (&p.model, &p.plants[i], &p.cfg), r, (seed, i as u32), next);
     res.infeasible = infeasible;
     res.invalid_action = bad;
     p.t_cmd[i] = t_cmd;
-    let seed = perturb::stream_seed(p.cfg.seed, reset_seed);
-    let n = perturb::noise(&p.cfg, seed, i as u32, s.episode, s.step, r.dim);
-    perturb::measure(&mut p.sensors[i], s, n, &t_cmd, &p.cfg, r);
     res
 }
 

@@ -9,9 +9,16 @@
 //! the robots and the noise are the same for any thread count or batch order. With every
 //! magnitude 0 each function is the identity to the last bit (lag and rate limit skipped,
 //! gains exactly 1), which `tests/randomize.rs` checks against the nominal env.
-use super::allocation::MAX_M;
+//!
+//! The actuator, the sensor and the step they make with the true robot ([`close_loop`]) are
+//! generic over the scalar (`allocation::Real`) and over the storage of their delay lines, so
+//! APG's model of the perturbed robot (`apg/robust.rs`: fixed arrays, dual numbers for its
+//! Jacobian) runs these very functions, not a copy of them.
+use nalgebra::Vector3;
+
+use super::allocation::{Real, MAX_M};
 use super::rng::draw_unit;
-use super::robot::{self, RState, Robot, Tensions, V3};
+use super::robot::{self, RState, RStepResult, Robot, Tensions, V3};
 use crate::config::{Dist, RandomizeConfig, Spread, VelocitySensing};
 
 /// The draw indices of a reset's parameters: each a pair (2k, 2k + 1) for Box-Muller.
@@ -116,14 +123,15 @@ impl ActuatorModel {
     }
 }
 
-/// One environment's actuator state: the commands in flight and the motors' tensions.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Actuator {
+/// One environment's actuator state: the commands in flight and the motors' tensions. `Q`
+/// holds at least `delay_steps` commands (the env's: a `Vec` of exactly that many).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Actuator<T = f64, Q = Vec<Tensions<T>>> {
     /// The last `delay_steps` commands, oldest at `head`.
-    pub queue: Vec<Tensions>,
+    pub queue: Q,
     pub head: usize,
     /// The motors' tension before gain and offset (0 at a reset, as the nominal env's).
-    pub y: Tensions,
+    pub y: Tensions<T>,
 }
 
 impl Actuator {
@@ -135,24 +143,31 @@ impl Actuator {
 
 /// Commanded tensions -> applied ones: the command `delay_steps` steps old, through the lag,
 /// the rate limit, then each cable's gain and offset, clamped to the cable's limits.
-pub fn actuate(a: &mut Actuator, cmd: &Tensions, m: &ActuatorModel, plant: &Plant) -> Tensions {
+///
+/// Derivatives (a dual `T`): the rate limit and the limits are clamps decided on the value, so
+/// a change clamped to the rate limit is the constant limit (the motors' tension then follows
+/// its last value with slope 1 and the command with 0), and a tension clamped to a cable's
+/// limit is constant; exactly at a kink (a value equal to the bound) the unclamped branch.
+pub fn actuate<T: Real, Q: AsMut<[Tensions<T>]>>(a: &mut Actuator<T, Q>, cmd: &Tensions<T>, m: &ActuatorModel, plant: &Plant) -> Tensions<T> {
     let delayed = if m.delay_steps == 0 {
         *cmd
     } else {
-        let old = a.queue[a.head];
-        a.queue[a.head] = *cmd;
+        let q = a.queue.as_mut();
+        let old = q[a.head];
+        q[a.head] = *cmd;
         a.head = (a.head + 1) % m.delay_steps;
         old
     };
     let r = &plant.robot;
-    let mut out = [0.0; MAX_M];
+    let mut out = [T::zero(); MAX_M];
     for j in 0..r.cables {
-        let mut y = if m.alpha == 1.0 { delayed[j] } else { a.y[j] + m.alpha * (delayed[j] - a.y[j]) };
+        // `x * c` for the f64 `c * x`: the same product bit for bit (IEEE products commute).
+        let mut y = if m.alpha == 1.0 { delayed[j] } else { a.y[j] + (delayed[j] - a.y[j]) * m.alpha };
         if m.max_step.is_finite() {
-            y = a.y[j] + (y - a.y[j]).clamp(-m.max_step, m.max_step);
+            y = a.y[j] + (y - a.y[j]).clamp_to(-m.max_step, m.max_step);
         }
         a.y[j] = y;
-        out[j] = (plant.gain[j] * y + plant.offset[j]).clamp(r.t_lo[j], r.t_hi[j]);
+        out[j] = (y * plant.gain[j] + plant.offset[j]).clamp_to(r.t_lo[j], r.t_hi[j]);
     }
     out
 }
@@ -160,21 +175,22 @@ pub fn actuate(a: &mut Actuator, cmd: &Tensions, m: &ActuatorModel, plant: &Plan
 /// What the controller sees of one state: position, velocity, and the acceleration its own
 /// model gives for them under its last command.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Reading {
-    pub p: V3,
-    pub v: V3,
-    pub a: V3,
+pub struct Reading<T = f64> {
+    pub p: Vector3<T>,
+    pub v: Vector3<T>,
+    pub a: Vector3<T>,
 }
 
-/// One environment's sensor state.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Sensor {
+/// One environment's sensor state. `R` holds at least `observation_delay_steps + 1` readings
+/// (the env's: a `Vec` of exactly that many).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sensor<T = f64, R = Vec<Reading<T>>> {
     /// The last `observation_delay_steps + 1` readings, oldest at `head`.
-    pub ring: Vec<Reading>,
+    pub ring: R,
     pub head: usize,
     /// The last measured position and the filtered difference (`velocity = "difference"`).
-    pub p_prev: V3,
-    pub v_filt: V3,
+    pub p_prev: Vector3<T>,
+    pub v_filt: Vector3<T>,
 }
 
 /// The noise of one step: position and velocity, per axis (0 where the spread is 0).
@@ -194,17 +210,17 @@ pub fn noise(cfg: &RandomizeConfig, seed: u64, env: u32, episode: u32, step: u32
 
 /// The reading of a true state (`s.p`, `s.v`) with this step's noise; `velocity = "difference"`
 /// updates the sensor's filter. `t_cmd`: the controller's last command, for its model's
-/// acceleration.
-fn read(sn: &mut Sensor, s: &RState, n: (V3, V3), t_cmd: &Tensions, cfg: &RandomizeConfig, nominal: &Robot) -> Reading {
+/// acceleration. The noise is exogenous: a constant added (derivative 0).
+fn read<T: Real, R>(sn: &mut Sensor<T, R>, s: &RState<T>, n: (V3, V3), t_cmd: &Tensions<T>, cfg: &RandomizeConfig, nominal: &Robot) -> Reading<T> {
     // Noise-free axes are the true ones bit for bit (no `+ 0.0` that would turn -0 into +0).
-    let p = if cfg.position_noise > 0.0 { s.p + n.0 } else { s.p };
+    let p = if cfg.position_noise > 0.0 { s.p + n.0.map(T::cst) } else { s.p };
     let v = match cfg.velocity {
         VelocitySensing::Exact => s.v,
-        VelocitySensing::Noisy => s.v + n.1,
+        VelocitySensing::Noisy => s.v + n.1.map(T::cst),
         VelocitySensing::Difference => {
-            let raw = (p - sn.p_prev) / nominal.base.dt;
+            let raw = (p - sn.p_prev) / T::cst(nominal.base.dt);
             let beta = if cfg.velocity_filter_s > 0.0 { 1.0 - (-nominal.base.dt / cfg.velocity_filter_s).exp() } else { 1.0 };
-            sn.v_filt = if beta == 1.0 { raw } else { sn.v_filt + (raw - sn.v_filt) * beta };
+            sn.v_filt = if beta == 1.0 { raw } else { sn.v_filt + (raw - sn.v_filt) * T::cst(beta) };
             sn.v_filt
         }
     };
@@ -223,23 +239,80 @@ pub fn start_sensor(s: &RState, n: (V3, V3), cfg: &RandomizeConfig) -> Sensor {
 
 /// Measure the true state `s` and return what the controller sees now: the reading of
 /// `observation_delay_steps` steps ago.
-pub fn measure(sn: &mut Sensor, s: &RState, n: (V3, V3), t_cmd: &Tensions, cfg: &RandomizeConfig, nominal: &Robot) -> Reading {
+pub fn measure<T: Real, R: AsRef<[Reading<T>]> + AsMut<[Reading<T>]>>(
+    sn: &mut Sensor<T, R>,
+    s: &RState<T>,
+    n: (V3, V3),
+    t_cmd: &Tensions<T>,
+    cfg: &RandomizeConfig,
+    nominal: &Robot,
+) -> Reading<T> {
     let now = read(sn, s, n, t_cmd, cfg, nominal);
-    sn.ring[sn.head] = now;
-    sn.head = (sn.head + 1) % sn.ring.len();
+    sn.ring.as_mut()[sn.head] = now;
+    sn.head = (sn.head + 1) % (cfg.observation_delay_steps as usize + 1);
     seen(sn)
 }
 
 /// The reading the controller sees now: after a write, `head` holds the oldest in the delay
 /// line (the newest when there is no delay).
-pub fn seen(sn: &Sensor) -> Reading {
-    sn.ring[sn.head]
+pub fn seen<T: Real, R: AsRef<[Reading<T>]>>(sn: &Sensor<T, R>) -> Reading<T> {
+    sn.ring.as_ref()[sn.head]
 }
 
 /// The state the controller works from: the true state's reference and counters with the
 /// reading's position, velocity and acceleration.
-pub fn view(s: &RState, r: &Reading) -> RState {
+pub fn view<T: Real>(s: &RState<T>, r: &Reading<T>) -> RState<T> {
     RState { p: r.p, v: r.v, a: r.a, ..*s }
+}
+
+/// An environment's start of an episode under `[randomize]` (`s` just reset, `seed` the
+/// stream of [`stream_seed`]): its true robot, its actuators at rest, its sensor's first
+/// reading. The env and APG's model begin every episode here.
+pub fn begin(cfg: &RandomizeConfig, m: &ActuatorModel, nominal: &Robot, s: &RState, seed: u64, env: u32) -> (Plant, Actuator, Sensor) {
+    let plant = draw(cfg, nominal, seed, env, s.episode);
+    let n = noise(cfg, seed, env, s.episode, s.step, nominal.dim);
+    (plant, Actuator::new(m), start_sensor(s, n, cfg))
+}
+
+/// The normalized actions `raw` (NaN: 0, flagged) as the controller's command from the state it
+/// sees and the nominal robot `r`: (tensions, the allocation was infeasible, an action was NaN).
+pub fn command_from_actions<T: Real>(raw: &[T], seen: &RState<T>, r: &Robot) -> (Tensions<T>, bool, bool) {
+    let (mut a, mut bad) = ([T::zero(); MAX_M], false);
+    for (k, x) in raw.iter().enumerate() {
+        let (v, b) = super::dynamics::sanitize_action(*x);
+        a[k] = v;
+        bad |= b;
+    }
+    let (t, infeasible) = robot::tensions(&a[..raw.len()], seen, r);
+    (t, infeasible, bad)
+}
+
+/// The rest of a step once the controller commanded `t_cmd`: the actuators turn it into the
+/// applied tensions (a NaN one: the cable's t_min, as `robot::step_tensions` reads it), the
+/// true robot (`plant`) moves the true state `s` (`next`: the reference's update), and the
+/// sensor reads the state reached with the step's noise from the stream `seed` for `env`. The
+/// result is the true robot's (reward, error, applied tensions).
+#[allow(clippy::too_many_arguments)]
+pub fn close_loop<T: Real, Q: AsMut<[Tensions<T>]>, R: AsRef<[Reading<T>]> + AsMut<[Reading<T>]>>(
+    act: &mut Actuator<T, Q>,
+    sn: &mut Sensor<T, R>,
+    s: &mut RState<T>,
+    t_cmd: &Tensions<T>,
+    (m, plant, cfg): (&ActuatorModel, &Plant, &RandomizeConfig),
+    nominal: &Robot,
+    (seed, env): (u64, u32),
+    next: &mut dyn FnMut(&mut RState<T>),
+) -> RStepResult<T> {
+    let applied = actuate(act, t_cmd, m, plant);
+    let r = &plant.robot;
+    let mut t = [T::zero(); MAX_M];
+    for j in 0..r.cables {
+        t[j] = if applied[j].value().is_nan() { T::cst(r.t_lo[j]) } else { applied[j].clamp_to(r.t_lo[j], r.t_hi[j]) };
+    }
+    let res = robot::advance_with(s, &t, r, next);
+    let n = noise(cfg, seed, env, s.episode, s.step, nominal.dim);
+    measure(sn, s, n, t_cmd, cfg, nominal);
+    res
 }
 
 /// A commanded tension vector from tensions in newtons (NaN: t_min, flagged), each clamped to

@@ -29,9 +29,11 @@ use crate::sac::Actor;
 
 mod model;
 mod native;
+mod robust;
 mod tracking;
 pub use model::{CentralDifferences, Model, StepInfo};
 pub use native::{rollout_gradient_native, NativeWorkspace, BLOCK_ROWS};
+pub use robust::{Queue, Ring, Robust, RobustState, MAX_DELAY};
 pub use tracking::{TrackState, Tracking};
 
 /// What one rollout measured.

@@ -183,7 +183,7 @@ impl Config {
 
 impl Config {
     /// `[randomize]`'s own checks (its delays against the shortest episode it runs in), and
-    /// what does not run it yet: the gpu backends and APG.
+    /// what does not run it yet: the gpu backends, platforms, and APG on paths or long delays.
     fn validate_randomize(&self) -> Result<(), String> {
         let Some(r) = &self.randomize else { return Ok(()) };
         let train_steps = if self.train.episode_steps > 0 { self.train.episode_steps } else { self.task.episode_steps };
@@ -196,7 +196,16 @@ impl Config {
             return Err("`[randomize]` perturbs point-mass robots only so far; a rigid platform (`robot.attachments`) runs without it".into());
         }
         if self.train.algorithm == Algorithm::Apg {
-            return Err("`train.algorithm` = \"apg\" differentiates the nominal step only (its gradient through the randomised physics and the sensors needs env/jacobian.rs of the true robot); `[randomize]` trains with \"sac\"".into());
+            // APG differentiates the perturbed closed loop (`apg/robust.rs`) at a point target,
+            // with delay lines of a fixed length.
+            if self.task.reference != PathKind::Point {
+                return Err("`task.reference`: `train.algorithm` = \"apg\" with `[randomize]` trains at a point target only so far (\"point\"); a path trains with \"sac\"".into());
+            }
+            for (field, k) in [("actuator_delay_steps", r.actuator_delay_steps), ("observation_delay_steps", r.observation_delay_steps)] {
+                if k > APG_MAX_DELAY_STEPS {
+                    return Err(format!("`randomize.{field}` = {k}: `train.algorithm` = \"apg\" holds delays of at most {APG_MAX_DELAY_STEPS} steps; longer ones train with \"sac\""));
+                }
+            }
         }
         Ok(())
     }

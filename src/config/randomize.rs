@@ -122,6 +122,10 @@ impl Default for RandomizeConfig {
     }
 }
 
+/// The longest delay (`actuator_delay_steps`, `observation_delay_steps`) APG's model of the
+/// perturbed robot holds (`apg/robust.rs`: fixed delay lines, so its state is `Copy`).
+pub const APG_MAX_DELAY_STEPS: u32 = 4;
+
 /// The perturbations `RandomizeConfig::only` can single out (each a group of fields).
 pub const PERTURBATIONS: [&str; 9] =
     ["mass_scale", "anchor_offset", "tension_gain", "tension_offset", "gravity_tilt", "actuator_lag", "actuator_delay", "tension_rate_limit", "sensing"];

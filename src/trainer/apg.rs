@@ -10,12 +10,15 @@
 //! Any point-mass robot trains: the paper's (2 cables in the plane, the path its configs
 //! evaluate on) on `action::step` with `Params`, every other on `robot::step` with `Robot`,
 //! its pairs from `robot::reset_state`; both through the one rollout of `apg` (`apg::Model`).
+//! Under `[randomize]` every robot (the paper's too, as the `cpu` env steps it then) trains on
+//! `apg::Robust`: pair i of iteration k starts as environment i's episode k of the env, with
+//! its own true robot drawn afresh.
 use super::state::TrainerState;
 use super::provenance::RunRecord;
 use super::run_loop::{interval_row, load_trainer_state, refuse_existing_run, resume_newest, resume_record, run_loop, save_run_checkpoint, start_run_dir};
 use super::run_loop::{Evaluation, LoopParts, TrainLoop};
 use super::{lr_scale, Progress, RunSummary};
-use crate::apg::{ApgLearner, Model, TrackState, Tracking};
+use crate::apg::{ApgLearner, Model, Robust, TrackState, Tracking};
 use crate::config::Config;
 use crate::env::dynamics::Params;
 use crate::env::reference::PathSpec;
@@ -38,10 +41,16 @@ enum Physics {
     Paper(Params),
     Robot(Robot),
     Tracking(Tracking, PathSpec),
+    /// `[randomize]`: the closed loop through the actuators, the true robot and the sensors.
+    Robust(Robust),
 }
 
 impl Physics {
     fn of(cfg: &Config) -> Result<Self> {
+        if let Some(r) = &cfg.randomize {
+            // Config::validate lets APG randomize at a point target only.
+            return Ok(Self::Robust(Robust::new(Robot::from_config(cfg)?, r)?));
+        }
         if let Some(spec) = PathSpec::from_config(cfg).map_err(anyhow::Error::msg)? {
             return Ok(Self::Tracking(Tracking { robot: Robot::from_config(cfg)? }, spec));
         }
@@ -54,6 +63,7 @@ impl Physics {
             Self::Paper(p) => (p.obs_dim(), p.act_dim()),
             Self::Robot(r) => (Model::obs_dim(r), Model::act_dim(r)),
             Self::Tracking(t, _) => (Model::obs_dim(t), Model::act_dim(t)),
+            Self::Robust(m) => (Model::obs_dim(m), Model::act_dim(m)),
         }
     }
 }
@@ -157,6 +167,7 @@ impl TrainLoop for ApgTrainer {
             Physics::Tracking(t, spec) => self.iterate_on(&t, |seed, env, episode| {
                 TrackState::begin(&spec, seed, env, episode, &t.robot).expect("Config::validate lets APG track periodic paths only")
             }),
+            Physics::Robust(m) => self.iterate_on(&m, |seed, env, episode| m.begin(seed, env, episode)),
         }
     }
     fn actor(&self) -> Actor {

@@ -1,6 +1,7 @@
 //! Analytic policy gradients on robots other than the paper's (`apg::Model` for `Robot`): the
 //! rollout gradient of a spatial robot against finite differences of the rollout itself, the
-//! shipped APG configs load and build, and a 3-D run killed with SIGKILL resumes bit for bit.
+//! shipped APG configs load and build, and a 3-D run (and one under `[randomize]`) killed with
+//! SIGKILL resumes bit for bit.
 mod apg_common;
 use candle_core::Device;
 use cspr::apg::{ApgLearner, Model};
@@ -64,9 +65,9 @@ fn cspr() -> Command {
     c
 }
 
-fn train_cmd(out: &Path, sets: &[&str]) -> Command {
+fn train_cmd(config: &str, out: &Path, sets: &[&str]) -> Command {
     let mut c = cspr();
-    c.arg("train").arg("--config").arg(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/apg-spatial-4cable.toml")).arg("--out").arg(out).arg("--seed").arg("7");
+    c.arg("train").arg("--config").arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(config)).arg("--out").arg(out).arg("--seed").arg("7");
     for s in sets {
         c.arg("--set").arg(s);
     }
@@ -98,12 +99,19 @@ fn metrics_without_timing(p: &Path) -> Vec<Vec<String>> {
 #[test]
 fn apg_on_a_spatial_robot_resumes_bit_exactly_after_sigkill() {
     for backend in ["candle", "native"] {
-        resumes_bit_exactly(backend);
+        resumes_bit_exactly("apg-spatial-4cable.toml", backend);
     }
 }
 
-fn resumes_bit_exactly(backend: &str) {
-    let root = std::env::temp_dir().join(format!("cspr-test-apg3d-{backend}-{}", std::process::id()));
+/// The same under `[randomize]` (`configs/robust-apg.toml`: each iteration's pairs draw their
+/// true robots and noise afresh from (seed, env, iteration), so nothing of them is saved).
+#[test]
+fn apg_under_randomize_resumes_bit_exactly_after_sigkill() {
+    resumes_bit_exactly("robust-apg.toml", "native");
+}
+
+fn resumes_bit_exactly(config: &str, backend: &str) {
+    let root = std::env::temp_dir().join(format!("cspr-test-apg3d-{config}-{backend}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let (a, b) = (root.join("a"), root.join("b"));
     let sets: [&str; 14] = [
@@ -122,9 +130,9 @@ fn resumes_bit_exactly(backend: &str) {
         "train.threads=2",
         &format!("apg.actor_backend=\"{backend}\""),
     ];
-    let out = train_cmd(&a, &sets).output().unwrap();
+    let out = train_cmd(config, &a, &sets).output().unwrap();
     assert!(out.status.success(), "reference run failed: {}", String::from_utf8_lossy(&out.stderr));
-    let mut child = train_cmd(&b, &sets).spawn().unwrap();
+    let mut child = train_cmd(config, &b, &sets).spawn().unwrap();
     let t0 = Instant::now();
     loop {
         let ckpts = std::fs::read_dir(&b).map(|d| d.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("ckpt-")).count()).unwrap_or(0);

@@ -342,7 +342,8 @@ fn bad_presets_exit_2_naming_the_field_and_write_nothing() {
     let o = out.to_str().unwrap();
     refused(&["eval", "--config", "configs/apg-pd.toml", "--controller", "pd", "--episodes", "2", "--perturb", "configs/randomize/lab.toml", "--backend", "gpu", "--out", o], "cpu backend only", &out);
     refused(&["train", "--config", "configs/robust-sac.toml", "--set", "train.backend=gpu", "--out", o], "train.backend", &out);
-    refused(&["train", "--config", "configs/robust-sac.toml", "--set", "train.algorithm=apg", "--out", o], "train.algorithm", &out);
+    // APG trains under [randomize] at a point target (tests/apg_robust.rs); a path it refuses.
+    refused(&["train", "--config", "configs/robust-sac.toml", "--set", "train.algorithm=apg", "--set", "task.reference=circle", "--out", o], "task.reference", &out);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -35,6 +35,9 @@ override RECORD_TENSION: bool = false;
 // sub-steps per control step.
 override ELASTIC: bool = false;
 override SUBSTEPS: u32 = 1u;
+// platform.pd_saturation: 0 halving, 1 bisection (PD_BISECTIONS iterations).
+override PD_SATURATION: u32 = 0u;
+override PD_BISECTIONS: u32 = 12u;
 
 const P_FLAG_TERMINATED: u32 = 1u;
 const P_FLAG_TRUNCATED: u32 = 2u;
@@ -388,9 +391,35 @@ fn pd_wrench(b: Body, rot: mat3x3f, target_p: vec3f, target_q: vec4f, kp: f32, k
     return Wrench(f, rot * tau_b);
 }
 
+// pd_saturation = "bisection" where the PD's wrench is infeasible: the static wrench's
+// allocation if even it is infeasible, else the share of the dynamic part bisected in [0, 1]
+// (lo feasible, hi infeasible) for PD_BISECTIONS iterations, the allocation at lo; flagged
+// infeasible either way.
+fn pd_bisection(pr: AllocProblem, f: vec3f, tau: vec3f) -> Allocation {
+    let f_static = -pp.gravity.xyz * pp.mass;
+    var best = allocate(with_wrench(pr, f_static, vec3f(0.0)));
+    if (best.feasible) {
+        var lo = 0.0;
+        var hi = 1.0;
+        for (var i = 0u; i < PD_BISECTIONS; i++) {
+            let mid = 0.5 * (lo + hi);
+            let al = allocate(with_wrench(pr, f_static + (f - f_static) * mid, tau * mid));
+            if (al.feasible) {
+                lo = mid;
+                best = al;
+            } else {
+                hi = mid;
+            }
+        }
+    }
+    best.feasible = false;
+    return best;
+}
+
 // The PD's tensions: its wrench allocated at the current pose; where no tension set gives it
 // (flagged infeasible), the largest share 1/2, 1/4, ... (SCALE_HALVINGS) of its dynamic part on
 // top of the gravity compensation that is feasible; else the nearest wrench to the full one.
+// PD_SATURATION 1: pd_bisection.
 fn pd_tensions(b: Body, target_p: vec3f, target_q: vec4f, kp: f32, kd: f32) -> Allocation {
     let rot = rotation(b.q);
     let pw = pd_wrench(b, rot, target_p, target_q, kp, kd);
@@ -398,6 +427,9 @@ fn pd_tensions(b: Body, target_p: vec3f, target_q: vec4f, kp: f32, kd: f32) -> A
     let full = allocate(with_wrench(pr, pw.f, pw.tau));
     if (full.feasible) {
         return full;
+    }
+    if (PD_SATURATION == 1u) {
+        return pd_bisection(pr, pw.f, pw.tau);
     }
     let f_static = -pp.gravity.xyz * pp.mass;
     var k = 0.5;

@@ -20,11 +20,32 @@ pub struct PlatformConfig {
     /// The reward's error is |e_p| + angle_weight * angle (m per rad): 0.5, so 0.1 degree
     /// weighs like 0.87 mm.
     pub angle_weight: f64,
+    /// How the computed-torque PD (`control.*`, and `pd_residual`'s base) saturates where the
+    /// tension limits cannot give its whole wrench: "halving" tries the shares 1/2, 1/4, ...
+    /// (6 of them) of its dynamic part on top of gravity compensation and takes the first
+    /// feasible one (the tensions jump where a wrench crosses the feasible set's boundary);
+    /// "bisection" bisects the share in [0, 1] for `pd_bisections` iterations (continuous up to
+    /// 2^-pd_bisections). Default "halving" (every trained figure used it).
+    pub pd_saturation: PdSaturation,
+    /// "bisection"'s iterations: the applied share is within 2^-this below the largest feasible
+    /// one; 1 to 30 (f32 resolves a share to 2^-24): 12. Unused by "halving".
+    pub pd_bisections: u32,
 }
+
+/// `platform.pd_saturation`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PdSaturation {
+    Halving,
+    Bisection,
+}
+
+/// `platform.pd_bisections`' range.
+pub const PD_BISECTIONS_MAX: u32 = 30;
 
 impl Default for PlatformConfig {
     fn default() -> Self {
-        Self { target_orientation_range_deg: 10.0, start_orientation_range_deg: 10.0, orientation_tolerance_deg: 0.1, angle_weight: 0.5 }
+        Self { target_orientation_range_deg: 10.0, start_orientation_range_deg: 10.0, orientation_tolerance_deg: 0.1, angle_weight: 0.5, pd_saturation: PdSaturation::Halving, pd_bisections: 12 }
     }
 }
 
@@ -53,6 +74,9 @@ impl PlatformConfig {
             if v > 180.0 {
                 return Err(format!("`{name}` is at most 180 degrees, got {v}"));
             }
+        }
+        if !(1..=PD_BISECTIONS_MAX).contains(&self.pd_bisections) {
+            return Err(format!("`platform.pd_bisections` is 1 to {PD_BISECTIONS_MAX} (the bisection's iterations), got {}", self.pd_bisections));
         }
         if everywhere_rank_deficient(robot, task) {
             return Err(format!(

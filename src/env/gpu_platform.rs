@@ -13,7 +13,7 @@ use super::platform::pose::{self, PState};
 use super::platform::Platform;
 use super::robot::V3;
 use super::{BatchedEnv, EnvSnapshot, Input, StepOutput, FLAG_INFEASIBLE, FLAG_TERMINATED, FLAG_TRUNCATED};
-use crate::config::{ActionMode, Config, ControlConfig, Integrator, Reward, Workspace};
+use crate::config::{ActionMode, Config, ControlConfig, Integrator, PdSaturation, Reward, Workspace};
 use crate::gpu::GpuContext;
 use anyhow::{anyhow, bail, Result};
 use bytemuck::Zeroable;
@@ -197,6 +197,11 @@ impl GpuPlatformEnv {
             ("RECORD_TENSION", if record { 1.0 } else { 0.0 }),
             ("ELASTIC", if self.r.elastic.is_some() { 1.0 } else { 0.0 }),
             ("SUBSTEPS", self.r.elastic.map_or(1, |e| e.substeps) as f64),
+            ("PD_SATURATION", match self.r.pd_saturation {
+                PdSaturation::Halving => 0.0,
+                PdSaturation::Bisection => 1.0,
+            }),
+            ("PD_BISECTIONS", self.r.pd_bisections as f64),
         ]
     }
 

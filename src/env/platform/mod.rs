@@ -25,7 +25,7 @@ pub mod pose;
 use super::allocation::{self, Allocation, Limits, Structure, MAX_M};
 use super::dynamics::{Params, MIN_CABLE_LENGTH};
 use super::robot::{Box3, CableGeometry, Tensions, V3};
-use crate::config::{CableModel, Config, Integrator, Workspace};
+use crate::config::{CableModel, Config, Integrator, PdSaturation, Workspace};
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion};
 
 pub type M3 = Matrix3<f64>;
@@ -61,6 +61,9 @@ pub struct Platform {
     pub pos_tolerance: f64,
     /// The reward's error: |e_p| + angle_weight * angle (m per rad).
     pub angle_weight: f64,
+    /// How the PD saturates (`platform.pd_saturation`) and the bisection's iterations.
+    pub pd_saturation: PdSaturation,
+    pub pd_bisections: u32,
     /// Elastic cables (`robot.cable = "elastic"`); None: ideal (the tension is what is commanded).
     pub elastic: Option<elastic::Elastic>,
 }
@@ -119,6 +122,8 @@ impl Platform {
             angle_tolerance: p.orientation_tolerance_deg.to_radians(),
             pos_tolerance: cfg.eval.success_threshold,
             angle_weight: p.angle_weight,
+            pd_saturation: p.pd_saturation,
+            pd_bisections: p.pd_bisections,
             elastic,
         })
     }

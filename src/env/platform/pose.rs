@@ -7,7 +7,8 @@
 //! poses, `cspr eval`'s holdability is decided on the pose the env runs, and nothing else is stored.
 use super::elastic::{self, Winches};
 use super::{accelerations, allocate_wrench, allocate_wrench_at, apply_walls, gyroscopic, holdable, integrate, rotation, Body, Platform, UQ};
-use crate::config::{ActionMode, ControlConfig, Workspace};
+use crate::config::{ActionMode, ControlConfig, PdSaturation, Workspace};
+use crate::env::allocation::Structure;
 use crate::env::allocation::{Allocation, MAX_M};
 use crate::env::control::PdGains;
 use crate::env::dynamics::{self, sanitize_action};
@@ -116,6 +117,7 @@ const SCALE_HALVINGS: u32 = 6;
 /// (`SCALE_HALVINGS` of them), on top of the gravity compensation that is feasible: so a saturated
 /// move keeps the direction of both its force and its torque (the nearest-wrench answer trades
 /// torque, in N m, against force, in N, and can spin the platform away on long moves).
+/// `platform.pd_saturation = "bisection"`: the largest share to 2^-N instead ([`pd_bisection`]).
 pub fn pd_tensions(s: &PState, r: &Platform, g: &PdGains) -> Allocation {
     let (f, tau) = pd_wrench(s, r, g);
     // One structure matrix for the pose, whichever wrenches are tried on it.
@@ -123,6 +125,9 @@ pub fn pd_tensions(s: &PState, r: &Platform, g: &PdGains) -> Allocation {
     let full = allocate_wrench_at(&a, f, tau, r);
     if full.feasible {
         return full;
+    }
+    if r.pd_saturation == PdSaturation::Bisection {
+        return pd_bisection(&a, f, tau, r).0;
     }
     let f_static = -r.gravity * r.mass;
     let mut k = 0.5;
@@ -134,6 +139,31 @@ pub fn pd_tensions(s: &PState, r: &Platform, g: &PdGains) -> Allocation {
         k *= 0.5;
     }
     full
+}
+
+/// `platform.pd_saturation = "bisection"` where the PD's wrench (f, tau) is infeasible at the
+/// pose of structure `a`: the static wrench (-m g, 0) alone if even it is infeasible (its nearest
+/// tensions), else the share s of the dynamic part bisected in [0, 1] for `pd_bisections`
+/// iterations (lo feasible, hi infeasible) and the allocation at lo; flagged infeasible either
+/// way; and the share applied (0: the static wrench). The feasible shares are an interval [0, s*] (a line through a convex set), so the answer
+/// is within 2^-N below s* wherever the tests near s* fall: two backends that disagree about one
+/// test point still end in overlapping brackets, and the tensions are continuous up to 2^-N.
+pub fn pd_bisection(a: &Structure, f: V3, tau: V3, r: &Platform) -> (Allocation, f64) {
+    let f_static = -r.gravity * r.mass;
+    let mut best = allocate_wrench_at(a, f_static, V3::zeros(), r);
+    let (mut lo, mut hi) = (0.0, 1.0);
+    if best.feasible {
+        for _ in 0..r.pd_bisections {
+            let mid = 0.5 * (lo + hi);
+            let al = allocate_wrench_at(a, f_static + (f - f_static) * mid, tau * mid, r);
+            if al.feasible {
+                (lo, best) = (mid, al);
+            } else {
+                hi = mid;
+            }
+        }
+    }
+    (Allocation { feasible: false, ..best }, lo)
 }
 
 pub fn pd_tensions_ctrl(s: &PState, r: &Platform, ctrl: &ControlConfig) -> Allocation {

@@ -275,9 +275,10 @@ fn is_optional_field(key: &str) -> bool {
     matches!(key, "sac.target_entropy" | "robot.attachments" | "robot.inertia" | "robot.cable")
 }
 
-/// Sections not written out at their defaults, which `--set` may still reach into.
+/// Sections not written out at their defaults, which `--set` may still reach into (`platform`:
+/// the shipped platforms' sections are at their defaults, so not in the written TOML).
 fn is_optional_section(key: &str) -> bool {
-    matches!(key, "robot.elastic")
+    matches!(key, "robot.elastic" | "platform")
 }
 
 fn parse_toml_value(raw: &str) -> toml::Value {

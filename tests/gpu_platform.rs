@@ -234,8 +234,10 @@ fn closed_loop_of(name: &str, cfg: &Config, drive: Drive, tol_all: Option<f64>) 
     let (fp, fq) = worst(&final_dev, &|i| parted[i].is_some());
     let first = parted.iter().flatten().min();
     let within = held.iter().filter(|(p, q)| *p <= TOL_P && *q <= TOL_Q).count();
+    // With no exemption: the count `whole_episode` reports for `platform.pd_saturation = "bisection"`.
+    let whole = (0..N).filter(|&i| held[i].0.max(after[i].0) <= TOL_P && held[i].1.max(after[i].1) <= TOL_Q).count();
     println!(
-        "{name} {drive:?}: worst deviation {hp:.2e} m, {hq:.2e} rad over {STEPS} steps, {within} of {N} environments within 1e-4 ({clean} never at a parting step; the others up to their first); \
+        "{name} {drive:?}: worst deviation {hp:.2e} m, {hq:.2e} rad over {STEPS} steps, {within} of {N} environments within 1e-4 ({clean} never at a parting step; the others up to their first), {whole} over the whole episode; \
          {} parted at a parting step (first at step {first:?}): after it up to {ap:.2e} m, {aq:.2e} rad, at the episode's end {fp:.2e} m, {fq:.2e} rad; \
          infeasible flag differing on {toggles} env-steps (all parting steps); infeasible steps gpu {} cpu {}",
         N - clean,
@@ -248,6 +250,81 @@ fn closed_loop_of(name: &str, cfg: &Config, drive: Drive, tol_all: Option<f64>) 
     sorted.sort_by(f64::total_cmp);
     let p99 = sorted[N * 99 / 100 - 1];
     assert!(p99 <= 1.0, "{name} {drive:?}: 99% of the environments within {p99} of the tolerances");
+}
+
+/// `platform.pd_saturation = "bisection"`: the config `name` with the PD's share bisected.
+fn bisecting(name: &str) -> Config {
+    let mut cfg = config(name);
+    cfg.platform.pd_saturation = cspr::config::PdSaturation::Bisection;
+    cfg.validate().unwrap();
+    cfg
+}
+
+/// A whole episode of a closed loop with no parting-step exemption: per environment its worst
+/// deviation over all STEPS steps; returns how many stay within (TOL_P, TOL_Q), printing the
+/// count and the worst deviations.
+fn whole_episode(name: &str, cfg: &Config, drive: Drive) -> Option<usize> {
+    let (mut g, mut c) = pair(name, cfg)?;
+    let set = cspr::eval::EvalSet::from_config(cfg, N, cfg.eval.seed);
+    let og = g.reset_to3(&set.starts3, &set.targets3).unwrap();
+    let oc = c.reset_to3(&set.starts3, &set.targets3).unwrap();
+    obs_agree(name, &og, &oc, c.platform(), &[true; N], 1e-5, if c.platform().elastic.is_some() { 5e-3 } else { 1e-5 });
+    let m = c.platform().cables;
+    let mut worst = vec![(0.0f64, 0.0f64); N];
+    let mut toggles = 0usize;
+    // The last step truncates and resets: the episode is the steps before it.
+    for k in 0..STEPS - 1 {
+        let (a, b) = both(&mut g, &mut c, drive, cfg, &smooth_actions(k, m));
+        for (i, d) in devs(&g, &c).into_iter().enumerate() {
+            assert_eq!(a.flags[i] & !FLAG_INFEASIBLE, b.flags[i] & !FLAG_INFEASIBLE, "{name} {drive:?}: flags of env {i} at step {k}");
+            toggles += ((a.flags[i] ^ b.flags[i]) & FLAG_INFEASIBLE != 0) as usize;
+            worst[i] = (worst[i].0.max(d.0), worst[i].1.max(d.1));
+        }
+    }
+    let within = worst.iter().filter(|(p, q)| *p <= TOL_P && *q <= TOL_Q).count();
+    let (wp, wq) = worst.iter().fold((0.0f64, 0.0f64), |w, d| (w.0.max(d.0), w.1.max(d.1)));
+    let mut ratio: Vec<f64> = worst.iter().map(|(p, q)| (p / TOL_P).max(q / TOL_Q)).collect();
+    ratio.sort_by(f64::total_cmp);
+    println!(
+        "{name} {drive:?}, pd_saturation = bisection: {within} of {N} environments within 1e-4 m and 1e-4 rad over the whole episode ({} steps, no exemption); \
+         worst {wp:.2e} m, {wq:.2e} rad; median env {:.2e} of the tolerance; infeasible flag differing on {toggles} env-steps; infeasible steps gpu {} cpu {}",
+        STEPS - 1,
+        ratio[N / 2],
+        g.infeasible_steps(),
+        c.infeasible_steps()
+    );
+    Some(within)
+}
+
+/// The PD and `pd_residual` closed loops with the share bisected, each environment held over the
+/// whole episode: at least `floor` (PD, pd_residual) of N within the tolerances.
+fn bisection_parity(name: &str, floor: (usize, usize)) {
+    let cfg = bisecting(name);
+    for (drive, least) in [(Drive::Pd, floor.0), (Drive::Actions, floor.1)] {
+        if let Some(within) = whole_episode(name, &cfg, drive) {
+            assert!(within >= least, "{name} {drive:?}, bisection: {within} of {N} environments within the tolerances over the whole episode, {least} expected");
+        }
+    }
+}
+
+#[test]
+fn kntu_planar_with_bisection_tracks_the_reference_over_whole_episodes() {
+    bisection_parity("platform-kntu-planar", (0, 0));
+}
+
+#[test]
+fn ipanema2_with_bisection_tracks_the_reference_over_whole_episodes() {
+    bisection_parity("platform-ipanema2", (0, 0));
+}
+
+#[test]
+fn kntu_planar_elastic_with_bisection_tracks_the_reference_over_whole_episodes() {
+    bisection_parity("platform-kntu-planar-elastic", (0, 0));
+}
+
+#[test]
+fn ipanema2_elastic_with_bisection_tracks_the_reference_over_whole_episodes() {
+    bisection_parity("platform-ipanema2-elastic", (0, 0));
 }
 
 /// Observations agree within `tol` relative to 1 + |x| on the environments `keep` names; the

@@ -372,3 +372,199 @@ fn bench_env_times_the_platform_itself() {
         assert!(row.env_steps_per_s > 0.0 && row.kernel_env_steps_per_s.is_none());
     }
 }
+
+// ---- platform.pd_saturation = "bisection" (pose::pd_bisection) ----
+
+/// A platform of a shipped config with the PD's saturation by bisection.
+fn bisecting(name: &str) -> (Platform, cspr::env::control::PdGains) {
+    let mut cfg = config(name);
+    cfg.platform.pd_saturation = cspr::config::PdSaturation::Bisection;
+    cfg.validate().unwrap();
+    (Platform::from_config(&cfg).unwrap(), cspr::env::control::PdGains::from_config(&cfg.control))
+}
+
+/// A pose task state of the evaluation's kind: a drawn start and target, the body moved by up to
+/// 0.3 m and turned by up to 0.3 rad from the target, moving at up to `speed` (m/s, rad/s).
+fn random_moving_state(rng: &mut ChaCha8Rng, env: u32, r: &Platform, speed: f64) -> pose::PState {
+    let mut s = pose::reset_state(11, env, 0, r);
+    let planar = |v: V3| if r.dim == 2 { V3::new(v.x, v.y, 0.0) } else { v };
+    s.body.p = s.target_p + planar(rand_v3(rng, 0.3));
+    s.body.q = (if r.dim == 2 { UQ::from_scaled_axis(V3::z() * rng.random_range(-0.3..0.3)) } else { rand_q(rng, 0.3) } * s.target_q).into_inner();
+    s.body.v = planar(rand_v3(rng, speed));
+    s.body.w = if r.dim == 2 { V3::z() * rng.random_range(-speed..speed) } else { rand_v3(rng, speed) };
+    s
+}
+
+/// The largest share s in [0, 1] with w_g + s w_d feasible at the pose of `a` (the LP max s over
+/// (t, s): A t - s w_d = w_g, t in the limits), by clarabel; None where even s = 0 is infeasible.
+fn clarabel_largest_share(a: &cspr::env::allocation::Structure, wg: &[f64; 6], wd: &[f64; 6], r: &Platform) -> Option<f64> {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
+    let (n, m) = (a.n(), a.m());
+    let mut rows: Vec<Vec<f64>> = (0..n).map(|k| (0..m).map(|j| a.get(k, j)).chain([-wd[k]]).collect()).collect();
+    let mut b: Vec<f64> = wg[..n].to_vec();
+    // t <= t_hi, -t <= -t_lo, s <= 1, -s <= 0.
+    for (sign, bound) in [(1.0, &r.t_hi), (-1.0, &r.t_lo)] {
+        for j in 0..m {
+            let mut row = vec![0.0; m + 1];
+            row[j] = sign;
+            rows.push(row);
+            b.push(sign * bound[j]);
+        }
+    }
+    for (sign, bound) in [(1.0, 1.0), (-1.0, 0.0)] {
+        let mut row = vec![0.0; m + 1];
+        row[m] = sign;
+        rows.push(row);
+        b.push(bound);
+    }
+    let q: Vec<f64> = (0..=m).map(|j| if j == m { -1.0 } else { 0.0 }).collect();
+    let settings = DefaultSettings { verbose: false, max_iter: 400, tol_gap_abs: 1e-12, tol_gap_rel: 1e-12, tol_feas: 1e-12, tol_ktratio: 1e-10, ..DefaultSettings::default() };
+    let cones = [ZeroConeT(n), NonnegativeConeT(2 * m + 2)];
+    let mut solver = DefaultSolver::new(&CscMatrix::zeros((m + 1, m + 1)), &q, &CscMatrix::from(rows.iter().map(|r| r.iter())), &b, &cones, settings).expect("clarabel setup");
+    solver.solve();
+    match solver.solution.status {
+        SolverStatus::Solved | SolverStatus::AlmostSolved => Some(solver.solution.x[m]),
+        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => None,
+        other => panic!("clarabel LP: {other:?}"),
+    }
+}
+
+/// The bisection applies a share within 2^-N below the largest feasible one (clarabel's LP), on
+/// random saturated states of IPAnema 2 and KNTU planar; the static wrench alone where even it is
+/// infeasible.
+#[test]
+fn the_bisection_finds_the_largest_feasible_share() {
+    for name in ["platform-ipanema2.toml", "platform-kntu-planar.toml"] {
+        let (r, g) = bisecting(name);
+        let step = 0.5f64.powi(r.pd_bisections as i32);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut saturated, mut static_infeasible, mut dynamic_feasible, mut worst) = (0, 0, 0, 0.0f64);
+        for case in 0..400 {
+            let s = random_moving_state(&mut rng, case, &r, 1.0);
+            let (f, tau) = pose::pd_wrench(&s, &r, &g);
+            let a = pf::structure(s.body.p, &s.body.q, &r);
+            if pf::allocate_wrench_at(&a, f, tau, &r).feasible {
+                continue;
+            }
+            let f_static = -r.gravity * r.mass;
+            let (al, share) = pose::pd_bisection(&a, f, tau, &r);
+            assert!(!al.feasible, "{name} case {case}: a scaled wrench is flagged infeasible");
+            let wg = pf::wrench_for(f_static, V3::zeros(), &r);
+            let wd = pf::wrench_for(f - f_static, tau, &r);
+            let mut wg6 = [0.0; 6];
+            let mut wd6 = [0.0; 6];
+            wg6[..wg.len()].copy_from_slice(&wg);
+            wd6[..wd.len()].copy_from_slice(&wd);
+            let best = clarabel_largest_share(&a, &wg6, &wd6, &r);
+            let st = pf::allocate_wrench_at(&a, f_static, V3::zeros(), &r);
+            if !st.feasible {
+                // The pose is not holdable: the static wrench's nearest tensions, by the rule, even
+                // where a share of the dynamic part would be feasible (the feasible shares are an
+                // interval that need not hold 0; halving may find one of them).
+                static_infeasible += 1;
+                dynamic_feasible += best.is_some() as usize;
+                assert_eq!(share, 0.0, "{name} case {case}");
+                assert_eq!(&al.t[..r.cables], &st.t[..r.cables], "{name} case {case}: not the static wrench's nearest tensions");
+                continue;
+            }
+            let best = best.unwrap_or_else(|| panic!("{name} case {case}: clarabel calls the static wrench infeasible"));
+            saturated += 1;
+            // Clarabel's own tolerance (1e-12 on the constraints) moves s* by far less than 1e-7.
+            assert!(share <= best + 1e-7 && best - share <= step + 1e-7, "{name} case {case}: share {share} against the largest feasible {best}");
+            worst = worst.max(best - share);
+            let got = pf::allocate_wrench_at(&a, f_static + (f - f_static) * share, tau * share, &r);
+            assert!(got.feasible && got.t == al.t, "{name} case {case}: the tensions are not the allocation of the share's wrench");
+        }
+        println!("{name}: {saturated} saturated states, share at most {worst:.2e} below clarabel's (2^-{} = {step:.2e}); {static_infeasible} with the static wrench infeasible ({dynamic_feasible} of them with a feasible share in (0, 1])", r.pd_bisections);
+        assert!(saturated >= 50, "{name}: only {saturated} saturated states of 400");
+    }
+}
+
+/// Across the boundaries where halving jumps (the whole wrench, then its half, turning
+/// infeasible as the speed grows), two states 1e-9 m/s apart: halving's tensions jump by a
+/// share of the dynamic part (1/2, then 1/4), the bisection's by at most 2^-N of it (the last
+/// bracket) plus the PD's gain times 1e-9.
+#[test]
+fn the_bisection_is_continuous_where_halving_jumps() {
+    for name in ["platform-ipanema2.toml", "platform-kntu-planar.toml"] {
+        let (r, g) = bisecting(name);
+        let halving = Platform { pd_saturation: cspr::config::PdSaturation::Halving, ..r };
+        let step = 0.5f64.powi(r.pd_bisections as i32);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (mut crossings, mut worst_bis, mut worst_finer, mut least_halving) = (0, 0.0f64, 0.0f64, f64::INFINITY);
+        for case in 0..200 {
+            let s0 = random_moving_state(&mut rng, case, &r, 1.0);
+            // At the target pose: the wrench is the static one plus lambda times the velocity's.
+            let mut s0 = pose::PState { body: Body { p: s0.target_p, q: s0.target_q.into_inner(), ..s0.body }, ..s0 };
+            if !pose::holdable_target(s0.target_p, &r, 0.0) {
+                continue;
+            }
+            let (v0, w0) = (s0.body.v, s0.body.w);
+            let speed = v0.norm() + w0.norm();
+            let at = |lambda: f64, s0: &mut pose::PState| {
+                s0.body.v = v0 * lambda;
+                s0.body.w = w0 * lambda;
+                *s0
+            };
+            let a = pf::structure(s0.target_p, &s0.target_q, &r);
+            let f_static = -r.gravity * r.mass;
+            let share_ok = |s: &pose::PState, k: f64| {
+                let (f, tau) = pose::pd_wrench(s, &r, &g);
+                pf::allocate_wrench_at(&a, f_static + (f - f_static) * k, tau * k, &r).feasible
+            };
+            for k in [1.0, 0.5] {
+                // lambda from feasible (0) to infeasible (hi), bisected to 1e-9 m/s of speed.
+                let mut hi = 1.0;
+                while share_ok(&at(hi, &mut s0), k) && hi < 1e6 {
+                    hi *= 2.0;
+                }
+                let mut lo = 0.0;
+                if hi >= 1e6 || !share_ok(&at(lo, &mut s0), k) {
+                    continue;
+                }
+                while (hi - lo) * speed > 1e-9 {
+                    let mid = 0.5 * (lo + hi);
+                    if share_ok(&at(mid, &mut s0), k) {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                let (sa, sb) = (at(lo, &mut s0), at(hi, &mut s0));
+                let jump = |p: &Platform| {
+                    let (ta, tb) = (pose::pd_tensions(&sa, p, &g).t, pose::pd_tensions(&sb, p, &g).t);
+                    (0..r.cables).map(|j| (ta[j] - tb[j]).abs()).fold(0.0, f64::max)
+                };
+                // The dynamic part's size in tensions: the whole PD's against the static ones.
+                let (tf, ts) = (pf::allocate_wrench_at(&a, pose::pd_wrench(&sa, &r, &g).0, pose::pd_wrench(&sa, &r, &g).1, &r).t, pose::compensating_tensions(&sa, &r).t);
+                let dynamic = (0..r.cables).map(|j| (tf[j] - ts[j]).abs()).fold(0.0, f64::max);
+                let (jb, jh) = (jump(&r), jump(&halving));
+                // The bisection's jump is the allocation's change over its last bracket (at sa,
+                // from its share lo to lo - 2^-N: sb's share, sb beyond the boundary by 1e-9):
+                // steep near the feasible set's boundary (the tensions nearest the middle move
+                // fast as the set of tension sets shrinks), and it shrinks with 2^-N.
+                let (fa, taua) = pose::pd_wrench(&sa, &r, &g);
+                let lo_a = if pf::allocate_wrench_at(&a, fa, taua, &r).feasible { 1.0 } else { pose::pd_bisection(&a, fa, taua, &r).1 };
+                let at_share = |sh: f64| pf::allocate_wrench_at(&a, f_static + (fa - f_static) * sh, taua * sh, &r).t;
+                let (t0, t1) = (at_share(lo_a), at_share(lo_a - step));
+                let bracket = (0..r.cables).map(|j| (t0[j] - t1[j]).abs()).fold(0.0, f64::max);
+                let gain = r.mass * (g.kp + g.kd) * 1e-6;
+                assert!(jb <= 1.01 * bracket + gain, "{name} case {case}, share {k}: bisection's tensions jump {jb:.3e} N, its last bracket spans {bracket:.3e} N");
+                let finer = jump(&Platform { pd_bisections: r.pd_bisections + 8, ..r });
+                assert!(finer <= jb / 16.0 + gain, "{name} case {case}, share {k}: with 8 more bisections the jump is {finer:.3e} N, {jb:.3e} N before");
+                assert!(jh >= 0.05 * dynamic, "{name} case {case}, share {k}: halving's jump {jh:.3e} N is not a share of the dynamic part {dynamic:.3e} N");
+                crossings += 1;
+                worst_bis = worst_bis.max(jb / dynamic);
+                worst_finer = worst_finer.max(finer / dynamic);
+                least_halving = least_halving.min(jh / dynamic);
+            }
+        }
+        println!(
+            "{name}: {crossings} boundary crossings 1e-9 m/s wide: the bisection's tensions jump by at most {worst_bis:.2e} of the dynamic part's tensions with {} bisections, {worst_finer:.2e} with {}; halving's by at least {least_halving:.2e}",
+            r.pd_bisections,
+            r.pd_bisections + 8
+        );
+        assert!(crossings >= 40, "{name}: only {crossings} crossings");
+    }
+}

@@ -124,6 +124,11 @@ pub fn metadata(cfg: &Config) -> HashMap<String, String> {
         let p = &cfg.platform;
         m.insert("angle_weight".into(), format!("{:?}", p.angle_weight));
         m.insert("orientation_tolerance_deg".into(), format!("{:?}", p.orientation_tolerance_deg));
+        // Only off the default (absent: "halving"), so every export at the default is as before.
+        if p.pd_saturation != crate::config::PdSaturation::Halving {
+            m.insert("pd_saturation".into(), word(&p.pd_saturation));
+            m.insert("pd_bisections".into(), p.pd_bisections.to_string());
+        }
         if elastic {
             let e = r.elastic_params();
             m.insert("cable_ea_each".into(), list(&(0..cables).map(|j| e.ea.get(j)).collect::<Vec<_>>()));

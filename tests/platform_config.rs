@@ -98,6 +98,10 @@ fn bad_platforms_are_refused_naming_the_field() {
         // APG's exact Jacobians cover point masses only.
         ("platform-ipanema2.toml", "algorithm", "algorithm = \"apg\"", "train.algorithm"),
         ("platform-ipanema2.toml", "orientation_tolerance_deg", "orientation_tolerance_deg = 0.0", "platform.orientation_tolerance_deg"),
+        ("platform-ipanema2.toml", "pd_saturation", "pd_saturation = \"scaling\"", "pd_saturation"),
+        ("platform-kntu-planar.toml", "pd_bisections", "pd_bisections = 0", "platform.pd_bisections"),
+        ("platform-kntu-planar.toml", "pd_bisections", "pd_bisections = 31", "platform.pd_bisections"),
+        ("platform-kntu-planar.toml", "pd_bisections", "pd_bisections = -3", "pd_bisections"),
     ];
     for (name, key, line, field) in cases {
         let msg = refused(&with_line(name, key, line));
@@ -132,5 +136,13 @@ fn train_on_a_bad_platform_exits_2_and_writes_nothing() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("robot.inertia"), "{err}");
     assert!(!run.exists(), "the run directory was written");
+    // `--set` reaches into the platform section (at its defaults, so not written out) and a bad
+    // value there exits 2 naming the field; a good one runs.
+    for (set, code, named) in [("platform.pd_saturation=bisection", 0, ""), ("platform.pd_bisections=0", 2, "platform.pd_bisections"), ("platform.pd_saturation=scaling", 2, "pd_saturation")] {
+        let out = Command::new(env!("CARGO_BIN_EXE_cspr")).args(["eval", "--controller", "pd", "--episodes", "1", "--config", &path("platform-kntu-planar.toml"), "--set", set]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "--set {set}: {err}");
+        assert!(err.contains(named), "--set {set}: {err}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -27,6 +27,13 @@
 //! saturated for the whole episode, sliding along the boundary) and long saturated moves meet
 //! them; the counts are printed.
 //!
+//! `platform.pd_saturation = "bisection"` (`pose::pd_bisection`): the PD's share bisected to
+//! 2^-12 instead of halved. Its whole episodes are held with no exemption (`whole_episode`): the
+//! counts within the tolerances are printed beside halving's whole-episode counts, and asserted
+//! at their measured floors. The bisection applies a wrench on the feasible set's boundary at
+//! every saturated step, where the f32 and f64 feasibility tests differ and the allocation's
+//! tensions are steepest, so it parts more environments than halving, not fewer.
+//!
 //! That the tolerances bite (measured once by editing the kernel): with the gyroscopic term
 //! dropped from Newton-Euler, IPAnema 2 with a full inertia tensor under the PD fails at step 9
 //! (1.03e-4 rad, no infeasible step yet; the shipped inertias make the term vanish, hence that
@@ -297,7 +304,9 @@ fn whole_episode(name: &str, cfg: &Config, drive: Drive) -> Option<usize> {
 }
 
 /// The PD and `pd_residual` closed loops with the share bisected, each environment held over the
-/// whole episode: at least `floor` (PD, pd_residual) of N within the tolerances.
+/// whole episode: at least `floor` (PD, pd_residual) of N within the tolerances. The floors are
+/// the counts measured on lavapipe (PD, pd_residual: KNTU 28, 27; IPAnema 2 26, 13; KNTU elastic
+/// 36, 30; IPAnema 2 elastic 23, 14) less 3; halving's whole-episode counts are 48-62 (module doc).
 fn bisection_parity(name: &str, floor: (usize, usize)) {
     let cfg = bisecting(name);
     for (drive, least) in [(Drive::Pd, floor.0), (Drive::Actions, floor.1)] {
@@ -309,22 +318,22 @@ fn bisection_parity(name: &str, floor: (usize, usize)) {
 
 #[test]
 fn kntu_planar_with_bisection_tracks_the_reference_over_whole_episodes() {
-    bisection_parity("platform-kntu-planar", (0, 0));
+    bisection_parity("platform-kntu-planar", (25, 24));
 }
 
 #[test]
 fn ipanema2_with_bisection_tracks_the_reference_over_whole_episodes() {
-    bisection_parity("platform-ipanema2", (0, 0));
+    bisection_parity("platform-ipanema2", (23, 10));
 }
 
 #[test]
 fn kntu_planar_elastic_with_bisection_tracks_the_reference_over_whole_episodes() {
-    bisection_parity("platform-kntu-planar-elastic", (0, 0));
+    bisection_parity("platform-kntu-planar-elastic", (33, 27));
 }
 
 #[test]
 fn ipanema2_elastic_with_bisection_tracks_the_reference_over_whole_episodes() {
-    bisection_parity("platform-ipanema2-elastic", (0, 0));
+    bisection_parity("platform-ipanema2-elastic", (20, 11));
 }
 
 /// Observations agree within `tol` relative to 1 + |x| on the environments `keep` names; the

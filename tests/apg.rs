@@ -105,11 +105,7 @@ fn rollout_gradient_matches_finite_differences_of_the_rollout() {
     let pw = [1.0, 2.5, 0.5];
     // A fixed pseudo-random direction over every parameter (the log-std head included, whose
     // gradient is zero: the rollout does not use it).
-    let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(actor, &s0, &pw, &prm, &cfg_h, &pool, 12345, 1e-3);
-    assert!(grad_norm > 0.0 && grad_norm.is_finite());
-    assert!(analytic.abs() > 1e-6, "a degenerate direction: {analytic}");
-    let rel = (analytic - numeric).abs() / numeric.abs();
-    assert!(rel < 0.02, "directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+    apg_common::assert_agrees("paper robot", apg_common::directional_derivatives(actor, &s0, &pw, &prm, &cfg_h, &pool, 12345, 1e-3), 1e-6);
 }
 
 /// The way into a tail window is the policy's own episode: `advance` from a start reaches the

@@ -77,12 +77,7 @@ fn tracking_rollout_gradient_matches_finite_differences_of_the_rollout() {
     let pw = [1.0, 2.0, 0.5];
     let apg = ApgConfig { horizon: 60, terminal_steps: 10, ..ApgConfig::default() };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(actor, &st, &pw, &model, &apg, &pool, 99, 1e-3);
-    assert!(grad_norm > 0.0 && grad_norm.is_finite());
-    assert!(analytic.abs() > 1e-7, "a degenerate direction: {analytic}");
-    let rel = (analytic - numeric).abs() / numeric.abs();
-    println!("circles: directional derivative {analytic:.6e}, finite differences {numeric:.6e} (relative {rel:.2e})");
-    assert!(rel < 0.02, "directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+    apg_common::assert_agrees("circles", apg_common::directional_derivatives(actor, &st, &pw, &model, &apg, &pool, 99, 1e-3), 1e-7);
 }
 
 /// The step Jacobians of the tracking step agree with central differences of the same step

@@ -181,12 +181,7 @@ fn robust_rollout_gradient_matches_finite_differences_of_the_rollout() {
         let starts: Vec<_> = (0..3).map(|i| model.begin(4, i, 0)).collect();
         let pw = [1.0, 2.0, 0.5];
         let apg = ApgConfig { horizon: 40, terminal_steps: 10, ..ApgConfig::default() };
-        let (analytic, numeric, grad_norm) = apg_common::directional_derivatives(learner.actor(), &starts, &pw, &model, &apg, &pool(), 12345, 1e-3);
-        assert!(grad_norm > 0.0 && grad_norm.is_finite(), "{name}");
-        assert!(analytic.abs() > 1e-7, "{name}: a degenerate direction: {analytic}");
-        let rel = (analytic - numeric).abs() / numeric.abs();
-        println!("{name}: directional derivative {analytic:.6e}, finite differences {numeric:.6e} (relative {rel:.2e})");
-        assert!(rel < 0.02, "{name}: directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+        apg_common::assert_agrees(name, apg_common::directional_derivatives(learner.actor(), &starts, &pw, &model, &apg, &pool(), 12345, 1e-3), 1e-7);
     }
 }
 

@@ -52,3 +52,14 @@ pub fn directional_derivatives<M: Model>(
     let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
     (analytic, numeric, stats.grad_norm)
 }
+
+/// The assertions every directional check makes: a finite, nonzero gradient, a direction along
+/// which the derivative is not degenerate (`|analytic| > min_analytic`), and agreement with the
+/// central difference within 2%.
+pub fn assert_agrees(name: &str, (analytic, numeric, grad_norm): (f64, f64, f64), min_analytic: f64) {
+    assert!(grad_norm > 0.0 && grad_norm.is_finite(), "{name}");
+    assert!(analytic.abs() > min_analytic, "{name}: a degenerate direction: {analytic}");
+    let rel = (analytic - numeric).abs() / numeric.abs();
+    println!("{name}: directional derivative {analytic:.6e}, finite differences {numeric:.6e} (relative {rel:.2e})");
+    assert!(rel < 0.02, "{name}: directional derivative {analytic} against finite differences {numeric} (relative error {rel})");
+}
